@@ -1,0 +1,63 @@
+"""cfw_learn — the core: device selection, the KR10 model, batched kinematics, SE(3) helpers.
+
+Public API only; internals live in ``_``-prefixed modules.
+"""
+
+from ._config import Config, check, check_positive
+from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module
+from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from ._kinematics import Kinematics
+from ._model import FRAMES, LINKS, TOOLS, Capsule, FTSensor, Inertial, Joint, RobotModel, Tool, load_kr10
+from ._spatial import (
+    as_tensor,
+    axis_angle_to_matrix,
+    invert_transform,
+    make_transform,
+    matrix_to_axis_angle,
+    matrix_to_pose7,
+    matrix_to_quat,
+    matrix_to_rpy,
+    pose7_to_matrix,
+    pose_error,
+    quat_to_matrix,
+    rpy_to_matrix,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ENV_VAR",
+    "FRAMES",
+    "LINKS",
+    "TOOLS",
+    "Capsule",
+    "Config",
+    "Device",
+    "FTSensor",
+    "Inertial",
+    "Joint",
+    "Kinematics",
+    "RobotModel",
+    "Tool",
+    "as_tensor",
+    "check",
+    "check_positive",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "axis_angle_to_matrix",
+    "cuda_device_count",
+    "invert_transform",
+    "load_kr10",
+    "make_transform",
+    "matrix_to_axis_angle",
+    "matrix_to_pose7",
+    "matrix_to_quat",
+    "matrix_to_rpy",
+    "pose7_to_matrix",
+    "pose_error",
+    "quat_to_matrix",
+    "resolve_device",
+    "rpy_to_matrix",
+    "warp_module",
+]

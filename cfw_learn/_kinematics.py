@@ -1,0 +1,210 @@
+"""Batched forward kinematics and the 6×6 geometric Jacobian of the tool frame.
+
+Two implementations of the same chain, built from the same :class:`~cfw_learn._model.RobotModel`:
+
+* ``backend="warp"`` — a Warp kernel, one thread per configuration, on the CPU or a CUDA device;
+* ``backend="torch"`` — pytorch-kinematics on the URDF generated from the model.
+
+Results are torch tensors on the chosen device: ``T_base_frames`` ``(B, 11, 4, 4)`` in the order of
+:data:`~cfw_learn._model.FRAMES` and ``J_base_tcp`` ``(B, 6, 6)`` with rows ``[v; ω]`` (base frame,
+reference point = tcp origin), columns = joints.
+"""
+
+from functools import cache
+
+import numpy as np
+import torch
+
+from ._device import Device, resolve_device, warp_module
+from ._model import FRAMES, RobotModel, load_kr10
+
+N_FRAMES = len(FRAMES)
+_DTYPES = {torch.float32: "float32", torch.float64: "float64"}
+
+
+@cache
+def _fk_kernel(precision: str):
+    """Warp FK + Jacobian kernel specialized for ``float32`` or ``float64`` (cached per precision)."""
+    wp = warp_module()
+    scalar = wp.float32 if precision == "float32" else wp.float64
+    mat44 = wp.types.matrix(shape=(4, 4), dtype=scalar)
+    vec3 = wp.types.vector(length=3, dtype=scalar)
+    one, zero = scalar(1.0), scalar(0.0)
+
+    @wp.func
+    def joint_rotation(axis: vec3, angle: scalar):
+        # Rodrigues, homogeneous (4, 4): rotation about a unit axis through the origin.
+        c = wp.cos(angle)
+        s = wp.sin(angle)
+        t = one - c
+        x = axis[0]
+        y = axis[1]
+        z = axis[2]
+        return mat44(
+            t * x * x + c, t * x * y - s * z, t * x * z + s * y, zero,
+            t * x * y + s * z, t * y * y + c, t * y * z - s * x, zero,
+            t * x * z - s * y, t * y * z + s * x, t * z * z + c, zero,
+            zero, zero, zero, one,
+        )  # fmt: skip
+
+    def fk_jacobian(
+        # Model:
+        joint_origin: wp.array(dtype=mat44),
+        joint_axis: wp.array(dtype=vec3),
+        fixed_chain: wp.array(dtype=mat44),
+        # Data in:
+        q_in: wp.array2d(dtype=scalar),
+        # Data out:
+        frames_out: wp.array2d(dtype=mat44),
+        jac_out: wp.array3d(dtype=scalar),
+    ):
+        b = wp.tid()
+        T = wp.identity(n=4, dtype=scalar)
+        frames_out[b, 0] = T
+        for j in range(6):
+            T = T * joint_origin[j] * joint_rotation(joint_axis[j], q_in[b, j])
+            frames_out[b, j + 1] = T
+        for k in range(4):
+            T = T * fixed_chain[k]
+            frames_out[b, 7 + k] = T
+        p_tcp = vec3(T[0, 3], T[1, 3], T[2, 3])
+        for j in range(6):
+            Tj = frames_out[b, j + 1]
+            a = joint_axis[j]
+            z = vec3(
+                Tj[0, 0] * a[0] + Tj[0, 1] * a[1] + Tj[0, 2] * a[2],
+                Tj[1, 0] * a[0] + Tj[1, 1] * a[1] + Tj[1, 2] * a[2],
+                Tj[2, 0] * a[0] + Tj[2, 1] * a[1] + Tj[2, 2] * a[2],
+            )
+            v = wp.cross(z, p_tcp - vec3(Tj[0, 3], Tj[1, 3], Tj[2, 3]))
+            for r in range(3):
+                jac_out[b, r, j] = v[r]
+                jac_out[b, r + 3, j] = z[r]
+
+    fk_jacobian.__name__ = f"fk_jacobian_{precision}"
+    fk_jacobian.__qualname__ = fk_jacobian.__name__
+    return wp.kernel(fk_jacobian, module="unique"), mat44, vec3
+
+
+class Kinematics:
+    """Batched FK and tool-frame Jacobian of a :class:`RobotModel` on one device.
+
+    Args:
+        model: The robot; default :func:`load_kr10` without a tool.
+        device: ``auto|cpu|cuda[:N]`` or a resolved :class:`Device` (see :func:`resolve_device`).
+        dtype: ``torch.float64`` (default) or ``torch.float32``.
+        backend: ``"warp"`` or ``"torch"`` (pytorch-kinematics).
+        enforce_limits: Reject joint vectors outside the model's limits.
+    """
+
+    def __init__(
+        self,
+        model: RobotModel | None = None,
+        device: str | Device | None = "cpu",
+        dtype: torch.dtype = torch.float64,
+        backend: str = "warp",
+        enforce_limits: bool = False,
+    ):
+        if dtype not in _DTYPES:
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if backend not in ("warp", "torch"):
+            raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
+        self.model = model or load_kr10()
+        self.device = resolve_device(device)
+        self.dtype = dtype
+        self.backend = backend
+        self.enforce_limits = enforce_limits
+        if backend == "warp":
+            self._init_warp()
+        else:
+            self._init_torch()
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _init_warp(self) -> None:
+        wp = warp_module()
+        self._kernel, mat44, vec3 = _fk_kernel(_DTYPES[self.dtype])
+        np_dt = np.float32 if self.dtype == torch.float32 else np.float64
+        origins = np.stack([j.T_parent_origin for j in self.model.joints]).astype(np_dt)
+        axes = np.array([j.axis for j in self.model.joints], dtype=np_dt)
+        dev = self.device.warp
+        self._origin = wp.array(origins, dtype=mat44, device=dev)
+        self._axis = wp.array(axes, dtype=vec3, device=dev)
+        self._fixed = wp.array(self.model.fixed_chain().astype(np_dt), dtype=mat44, device=dev)
+        self._mat44, self._vec3 = mat44, vec3
+
+    def _init_torch(self) -> None:
+        import pytorch_kinematics as pk
+
+        # pytorch-kinematics parses origins in the default dtype: parse in float64 so nothing is lost.
+        default = torch.get_default_dtype()
+        torch.set_default_dtype(torch.float64)
+        try:
+            chain = pk.build_serial_chain_from_urdf(self.model.to_urdf().encode(), "tcp")
+        finally:
+            torch.set_default_dtype(default)
+        self._chain = chain.to(dtype=self.dtype, device=self.device.torch)
+
+    # -- API ---------------------------------------------------------------------------------------
+    def _prepare(self, q) -> tuple[torch.Tensor, bool]:
+        q_np = self.model.check_q(q, "q", self.enforce_limits)
+        single = q_np.ndim == 1
+        if isinstance(q, torch.Tensor):
+            qt = q.to(dtype=self.dtype, device=self.device.torch)
+        else:
+            qt = torch.as_tensor(q_np, dtype=self.dtype, device=self.device.torch)
+        return (qt[None] if single else qt).contiguous(), single
+
+    def fk_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames and Jacobian for joint vectors ``q`` ``(B, 6)`` (or ``(6,)``).
+
+        Returns:
+            ``T_base_frames`` ``(B, 11, 4, 4)`` and ``J_base_tcp`` ``(B, 6, 6)`` (batch dim dropped for 1-D
+            input).
+
+        Raises:
+            ValueError: ``q`` has the wrong shape, is not finite, or (with ``enforce_limits``) is out of range.
+        """
+        qt, single = self._prepare(q)
+        frames, jac = self._warp(qt) if self.backend == "warp" else self._torch(qt)
+        return (frames[0], jac[0]) if single else (frames, jac)
+
+    def fk(self, q) -> torch.Tensor:
+        """All frames ``T_base_frames`` ``(B, 11, 4, 4)``; see :meth:`fk_jacobian`."""
+        return self.fk_jacobian(q)[0]
+
+    def jacobian(self, q) -> torch.Tensor:
+        """Geometric Jacobian ``J_base_tcp`` ``(B, 6, 6)``; see :meth:`fk_jacobian`."""
+        return self.fk_jacobian(q)[1]
+
+    def frame_index(self, name: str) -> int:
+        """Index of a frame name in the ``frames`` axis."""
+        if name not in FRAMES:
+            raise ValueError(f"frame {name!r} is not one of {FRAMES}")
+        return FRAMES.index(name)
+
+    # -- backends ----------------------------------------------------------------------------------
+    def _warp(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        wp = warp_module()
+        B = q.shape[0]
+        frames = torch.empty((B, N_FRAMES, 4, 4), dtype=self.dtype, device=self.device.torch)
+        jac = torch.empty((B, 6, 6), dtype=self.dtype, device=self.device.torch)
+        if B == 0:
+            return frames, jac
+        wp.launch(
+            self._kernel,
+            dim=B,
+            inputs=[self._origin, self._axis, self._fixed, wp.from_torch(q)],
+            outputs=[wp.from_torch(frames, dtype=self._mat44), wp.from_torch(jac)],
+            device=self.device.warp,
+        )
+        return frames, jac
+
+    def _torch(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B = q.shape[0]
+        tf = self._chain.forward_kinematics(q, end_only=False)
+        frames = torch.empty((B, N_FRAMES, 4, 4), dtype=self.dtype, device=self.device.torch)
+        frames[:, 0] = torch.eye(4, dtype=self.dtype, device=self.device.torch)
+        for i, name in enumerate(FRAMES[1:], start=1):
+            frames[:, i] = tf[name].get_matrix()
+        jac = self._chain.jacobian(q)
+        return frames, jac

@@ -1,0 +1,1 @@
+"""controllers — compliant control of a position-controlled arm, its dynamics and its analysis."""

@@ -1,0 +1,1 @@
+"""knife_net — see DESIGN.md (being built)."""

@@ -1,0 +1,1 @@
+"""safety_gpu — see DESIGN.md (being built)."""

@@ -1,0 +1,98 @@
+"""The installed ``cfw`` console script: info, demo, common flags, errors (subprocess, CPU)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+CFW = shutil.which("cfw", path=str(Path(sys.executable).parent)) or "cfw"
+ENV = {**os.environ, "CFW_DEVICE": "cpu"}
+
+
+def cfw(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([CFW, *args], capture_output=True, text=True, env=ENV, cwd=cwd, timeout=600)
+
+
+def test_info_json(tmp_path):
+    r = cfw("info", "--json", "--out", str(tmp_path / "info"))
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["devices"]["resolved"] == "cpu"
+    assert info["packages"]["warp-lang"] and info["packages"]["mujoco"]
+    assert "warp" in info["warp_kernel_cache"]
+    assert json.loads((tmp_path / "info" / "metrics.json").read_text()) == info
+
+
+def test_demo_json_writes_outputs(tmp_path):
+    out = tmp_path / "demo"
+    r = cfw("demo", "--json", "--out", str(out), "--set", "batch=256", "--set", "trajectory_steps=10")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["batch"] == 256 and m["device"] == "cpu"
+    assert m["warp_vs_torch"]["frames_max_abs"] < 1e-6
+    assert m["warp_vs_mujoco"]["tcp_pos_max_abs_m"] < 1e-9
+    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf"):
+        assert (out / name).is_file(), name
+    assert yaml.safe_load((out / "config.yaml").read_text())["batch"] == 256
+    from cfw_learn import viz
+
+    entities = viz.read_recording(out / "demo.rrd")
+    assert any(e.startswith("/world/kr10") or e.startswith("world/kr10") for e in entities), sorted(entities)
+
+
+def test_default_out_and_human_output(tmp_path):
+    r = cfw("info", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    runs = list((tmp_path / "runs" / "info").iterdir())
+    assert len(runs) == 1 and (runs[0] / "metrics.json").is_file()
+    assert f"outputs in {runs[0].resolve()}" in r.stdout
+
+
+def test_config_file_and_rerun_flag(tmp_path):
+    (tmp_path / "c.yaml").write_text("batch: 8\ntrajectory_steps: 3\nmujoco_checks: 2\n")
+    rrd = tmp_path / "x.rrd"
+    r = cfw(
+        "demo",
+        "--config",
+        str(tmp_path / "c.yaml"),
+        "--rerun",
+        str(rrd),
+        "--out",
+        str(tmp_path / "o"),
+        "--json",
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["batch"] == 8 and rrd.is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["demo", "--set", "batch=0"], "batch = 0: expected an integer >= 1"),
+        (["demo", "--set", "tool=hammer"], "tool = 'hammer'"),
+        (["demo", "--device", "cuda"], "device 'cuda'"),
+        (["info", "--set", "nope=1"], "unknown key 'nope'"),
+    ],
+)
+def test_bad_input_exit_2(tmp_path, args, match):
+    if "cuda" in args:
+        from cfw_learn import cuda_device_count
+
+        if cuda_device_count():
+            pytest.skip("machine has a GPU")
+    r = cfw(*args, "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and match in r.stderr, r.stderr
+
+
+def test_groups_listed_and_empty_group_exit_2():
+    r = cfw("--help")
+    for g in ("safety", "knife", "tune", "train", "control", "plaster", "bench", "reproduce", "demo", "info"):
+        assert g in r.stdout
+    assert cfw("plaster").returncode == 2

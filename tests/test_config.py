@@ -1,0 +1,73 @@
+"""Typed configs: defaults, file loading, key=value overrides, validation errors, atomic writes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from cfw_learn import Config, atomic_write_json, check
+
+
+@dataclasses.dataclass
+class Inner(Config):
+    gain: float = 1.0
+    axes: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def validate(self) -> None:
+        check(self.gain > 0, "inner.gain", self.gain, "> 0")
+
+
+@dataclasses.dataclass
+class Outer(Config):
+    name: str = "x"
+    steps: int = 10
+    inner: Inner = dataclasses.field(default_factory=Inner)
+
+
+def test_override_and_roundtrip(tmp_path):
+    cfg = Outer().override(["steps=20", "inner.gain=2.5", "inner.axes=[1, 2, 3]"])
+    assert cfg.steps == 20 and cfg.inner.gain == 2.5 and cfg.inner.axes == (1.0, 2.0, 3.0)
+    for suffix in (".yaml", ".json"):
+        path = cfg.save(tmp_path / f"c{suffix}")
+        assert Outer.load(path) == cfg
+
+
+def test_partial_file_keeps_defaults(tmp_path):
+    (tmp_path / "c.yaml").write_text("inner:\n  gain: 3\n")
+    cfg = Outer.load(tmp_path / "c.yaml")
+    assert cfg.inner.gain == 3.0 and cfg.steps == 10 and cfg.inner.axes == (1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("pairs", "match"),
+    [
+        (["nope=1"], "unknown key 'nope'"),
+        (["inner.nope=1"], "unknown key 'inner.nope'"),
+        (["steps"], "key=value"),
+        (["steps=abc"], "Outer.steps must be int"),
+        (["inner.axes=[1, 2]"], "must have 3 entries"),
+    ],
+)
+def test_bad_overrides(pairs, match):
+    with pytest.raises(ValueError, match=match):
+        Outer().override(pairs)
+
+
+def test_validate_names_field():
+    with pytest.raises(ValueError, match=r"inner.gain = -1.0: expected > 0"):
+        Outer().override(["inner.gain=-1"]).validate()
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        Outer.load(tmp_path / "missing.yaml")
+
+
+def test_atomic_json_handles_numpy_and_nan(tmp_path):
+    import numpy as np
+
+    p = atomic_write_json(tmp_path / "m.json", {"a": np.float32(1.5), "b": np.arange(3), "c": float("nan")})
+    assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None}
+    assert list(tmp_path.iterdir()) == [p]  # no temp files left behind

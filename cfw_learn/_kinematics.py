@@ -145,17 +145,24 @@ class Kinematics:
         self._chain = chain.to(dtype=self.dtype, device=self.device.torch)
 
     # -- API ---------------------------------------------------------------------------------------
-    def _prepare(self, q) -> tuple[torch.Tensor, bool]:
-        q_np = self.model.check_q(q, "q", self.enforce_limits)
-        single = q_np.ndim == 1
-        if isinstance(q, torch.Tensor):
-            qt = q.to(dtype=self.dtype, device=self.device.torch)
-        else:
-            qt = torch.as_tensor(q_np, dtype=self.dtype, device=self.device.torch)
+    def _prepare(self, q, validate: bool) -> tuple[torch.Tensor, bool]:
+        if validate:
+            q = self.model.check_q(q, "q", self.enforce_limits)
+        qt = torch.as_tensor(q, dtype=self.dtype, device=self.device.torch)
+        single = qt.ndim == 1
         return (qt[None] if single else qt).contiguous(), single
 
-    def fk_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+    def fk_jacobian(
+        self, q, validate: bool = True, out: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Frames and Jacobian for joint vectors ``q`` ``(B, 6)`` (or ``(6,)``).
+
+        Args:
+            q: Joint vectors (numpy, list or a torch tensor on any device).
+            validate: Check shape/finiteness/limits first (one device sync for a tensor). ``False`` is the
+                launch-only path for hot loops and CUDA-graph capture: the caller guarantees valid input.
+            out: Preallocated ``(frames (B, 11, 4, 4), jac (B, 6, 6))`` on the device, in ``dtype``
+                (Warp backend; avoids allocation, e.g. inside a captured graph).
 
         Returns:
             ``T_base_frames`` ``(B, 11, 4, 4)`` and ``J_base_tcp`` ``(B, 6, 6)`` (batch dim dropped for 1-D
@@ -164,8 +171,11 @@ class Kinematics:
         Raises:
             ValueError: ``q`` has the wrong shape, is not finite, or (with ``enforce_limits``) is out of range.
         """
-        qt, single = self._prepare(q)
-        frames, jac = self._warp(qt) if self.backend == "warp" else self._torch(qt)
+        qt, single = self._prepare(q, validate)
+        if self.backend == "warp":
+            frames, jac = self._warp(qt, out)
+        else:
+            frames, jac = self._torch(qt)
         return (frames[0], jac[0]) if single else (frames, jac)
 
     def fk(self, q) -> torch.Tensor:
@@ -183,11 +193,19 @@ class Kinematics:
         return FRAMES.index(name)
 
     # -- backends ----------------------------------------------------------------------------------
-    def _warp(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _warp(self, q: torch.Tensor, out=None) -> tuple[torch.Tensor, torch.Tensor]:
         wp = warp_module()
         B = q.shape[0]
-        frames = torch.empty((B, N_FRAMES, 4, 4), dtype=self.dtype, device=self.device.torch)
-        jac = torch.empty((B, 6, 6), dtype=self.dtype, device=self.device.torch)
+        if out is None:
+            frames = torch.empty((B, N_FRAMES, 4, 4), dtype=self.dtype, device=self.device.torch)
+            jac = torch.empty((B, 6, 6), dtype=self.dtype, device=self.device.torch)
+        else:
+            frames, jac = out
+            if frames.shape != (B, N_FRAMES, 4, 4) or jac.shape != (B, 6, 6) or frames.dtype != self.dtype:
+                raise ValueError(
+                    f"out must be ((B, {N_FRAMES}, 4, 4), (B, 6, 6)) tensors of {self.dtype} with B = {B}, got "
+                    f"{tuple(frames.shape)}, {tuple(jac.shape)} of {frames.dtype}"
+                )
         if B == 0:
             return frames, jac
         wp.launch(

@@ -218,14 +218,30 @@ class RobotModel:
         rng = np.random.default_rng(rng)
         return rng.uniform(self.q_lower + margin, self.q_upper - margin, size=(n, self.dof))
 
-    def check_q(self, q: np.ndarray, name: str = "q", enforce_limits: bool = False) -> np.ndarray:
+    def check_q(self, q, name: str = "q", enforce_limits: bool = False):
         """Validate joint vectors: shape ``(B, 6)`` (or ``(6,)``), finite, and optionally within limits.
+
+        A ``torch.Tensor`` is checked where it lives (one device→host sync for the verdict, no copy of the
+        batch) and returned as is; anything else is returned as a float64 ``numpy`` array.
 
         Raises:
             ValueError: naming ``name``, the expected shape/range and the offending value.
         """
+        if hasattr(q, "detach"):  # torch.Tensor
+            if q.ndim not in (1, 2) or q.shape[-1] != self.dof:
+                raise ValueError(f"{name} must have shape (B, {self.dof}) or ({self.dof},), got {tuple(q.shape)}")
+            if not q.is_floating_point():
+                raise ValueError(f"{name} must be a floating tensor, got dtype {q.dtype}")
+            ok = bool(q.isfinite().all())
+            if ok and enforce_limits:
+                lo = q.new_tensor(self.q_lower)
+                hi = q.new_tensor(self.q_upper)
+                ok = bool(((q >= lo) & (q <= hi)).all())
+            if not ok:  # error path only: find and name the offending entry on the host
+                self.check_q(q.detach().cpu().double().numpy(), name, enforce_limits)
+            return q
         try:
-            q = np.asarray(q.detach().cpu().numpy() if hasattr(q, "detach") else q, dtype=float)
+            q = np.asarray(q, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"{name} must be a numeric array of shape (B, {self.dof}), got {q!r:.60}") from None
         if q.ndim not in (1, 2) or q.shape[-1] != self.dof:

@@ -172,3 +172,31 @@ def test_bad_constructor_arguments(model):
         Kinematics(model, dtype=torch.float16)
     with pytest.raises(ValueError, match="backend"):
         Kinematics(model, backend="jax")
+
+
+def test_tensor_input_validated_on_its_device(model):
+    kin = Kinematics(model, enforce_limits=True)
+    q = torch.zeros(4, 6, dtype=torch.float64)
+    q[2, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"q must be finite; q\[\(2, 3\)\] = nan"):
+        kin.fk(q)
+    q[2, 3] = 0.0
+    q[1, 1] = 1.0
+    with pytest.raises(ValueError, match="outside the joint_a2 range"):
+        kin.fk(q)
+    with pytest.raises(ValueError, match=r"q must have shape \(B, 6\)"):
+        kin.fk(torch.zeros(3, 7))
+
+
+def test_launch_only_path_with_preallocated_outputs(model):
+    kin = Kinematics(model)
+    q = torch.as_tensor(model.random_q(64, rng=11))
+    frames = torch.empty((64, len(FRAMES), 4, 4), dtype=torch.float64)
+    jac = torch.empty((64, 6, 6), dtype=torch.float64)
+    F, J = kin.fk_jacobian(q, validate=False, out=(frames, jac))
+    assert F.data_ptr() == frames.data_ptr() and J.data_ptr() == jac.data_ptr()
+    F_ref, J_ref = kin.fk_jacobian(q)
+    np.testing.assert_array_equal(F.numpy(), F_ref.numpy())
+    np.testing.assert_array_equal(J.numpy(), J_ref.numpy())
+    with pytest.raises(ValueError, match="out must be"):
+        kin.fk_jacobian(q, out=(frames[:3], jac))

@@ -4,6 +4,7 @@ Public API only; each topic lives in a ``_``-prefixed module that declares its `
 """
 
 from ._compliance import *  # noqa: F403
+from ._contact_demo import *  # noqa: F403
 from ._contact_model import *  # noqa: F403
 from ._dmp import *  # noqa: F403
 from ._drill import *  # noqa: F403

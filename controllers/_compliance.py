@@ -1,3 +1,626 @@
-"""(being written)."""
+"""Forward-dynamics compliance control (FDCC) of a stiff position-controlled arm, thesis §3.2 / Fig 3.3.
 
-__all__: list[str] = []
+One controller, batched over ``n_envs`` worlds with gains per world. Each RSI cycle (default 4 ms):
+
+1. **Net wrench** (Fig 3.3) at the tcp, per axis of the *gains frame* (``"tool"`` = current tcp frame, or
+   ``"base"``)::
+
+       F_net = K_r ⊙ ΔX_sub − b_r ⊙ Ẋ + F_sens + F_d
+
+   ``K_r ΔX − b_r Ẋ`` is the impedance of Eq 3.2 (pose error ``ΔX`` of Eq 3.11–3.15 via
+   :func:`cfw_learn.pose_error`); its inertial term ``− I_r Ẍ`` is realized by the virtual mass itself
+   (step 3), so the loop settles where Eq 3.2 balances the external wrench. ``F_sens`` is the admittance
+   contribution, ``F_d`` the force-control contribution, and ``ΔX_sub`` is ``ΔX`` with the spring component
+   co-linear with ``F_d`` removed (§3.2.1: a 5 mm localization error at 1000 N/m would otherwise turn a
+   40 N target into 35 or 45 N). Force and torque parts are substituted separately.
+2. **PD to zero**: ``F_ctrl = k_p ⊙ F_net + k_d ⊙ ΔF_net / Δt_cycle`` (backward difference at the cycle
+   rate, held over the cycle, reset bumplessly whenever the gains of a world change).
+3. **Virtual mass**: ``F_ctrl`` drives the virtual end effector of inertia ``I_r = blockdiag(m·1, I)``:
+
+   * ``mapping="fd"`` (default, Eq 3.7–3.8): ``q̈ = f_FD(q, q̇, F_ctrl)`` through the Warp kernel of
+     :mod:`controllers._forward_dynamics` — the chain with all mass in the end effector and small link
+     masses, so singular poses do not blow up;
+   * ``mapping="jacobian"`` (Eq 3.9–3.10): ``Ẍ = I_r⁻¹ F_ctrl`` in Cartesian space, ``q̇ = J⁺ Ẋ`` with
+     damped least squares near singularities.
+
+With ``k_p = 1, k_d = 0`` the realized closed loop is exactly ``I_r Ẍ + b_r Ẋ + K_r (X − X_d) = F_ext``:
+``k_p`` divides the effective inertia, ``k_d`` adds ``k_d K_r`` damping and ``k_d b_r`` inertia.
+
+Sign conventions: ``F_sens`` is the wrench the environment exerts **on the tool**; ``F_d`` is the wrench
+the tool should exert **on the environment**; in steady contact ``F_sens = −F_d``. Both at the tcp, with
+components in ``wrench_frame``. Poses are ``T_base_tcp`` ``(B, 4, 4)``; twists/wrenches ``[v; ω]``/``[f; τ]``.
+
+Integration defaults (explicit in :class:`ComplianceConfig`): classic **RK4**, **one** iteration per
+cycle, virtual step = cycle (real-time consistent: the impedance holds in real time), **no** joint
+damping. Why: RK4 reproduces the continuous target impedance to < 0.1 % in overshoot and settling at the
+default gains (ω_n = 14 rad/s, Δt = 4 ms) for four FK+FD evaluations per cycle, while semi-implicit
+Euler — first order — errs by 3.3 % (ζ = 0.5) with one iteration and still by ~5 % (ζ = 0.7,
+ω_n = 22 rad/s) with four. Wrenches are held over the cycle (zero-order hold), so RK4 adds no lag in
+contact. Joint damping ``c`` adds ``m·c`` of Cartesian damping, distorting the target, and is therefore off;
+turn it on (≈1 s⁻¹) to bleed null-space drift when working through singular poses. Use
+``"semi_implicit_euler"`` (one evaluation, the Eq 3.10 form) where the CPU budget of a single world is
+tight; it also has a little more margin in very stiff contact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from cfw_learn import Config, Device, RobotModel, check, load_kr10, pose_error, resolve_device
+
+from ._forward_dynamics import DEFAULT_LINK_INERTIA, DEFAULT_LINK_MASS, ForwardDynamics, virtual_model
+
+__all__ = ["ComplianceConfig", "ComplianceController", "ComplianceGains", "ComplianceState", "damped_pinv"]
+
+log = logging.getLogger(__name__)
+
+MAPPINGS = ("fd", "jacobian")
+INTEGRATORS = ("rk4", "semi_implicit_euler")
+FRAMES = ("tool", "base")
+
+
+def _finite(values) -> bool:
+    return all(isinstance(v, int | float) and math.isfinite(v) for v in values)
+
+
+@dataclass
+class ComplianceGains(Config):
+    """One impedance set (Eq 3.3–3.5) plus the PD on the net wrench; per axis ``[x y z rx ry rz]``.
+
+    Attributes:
+        stiffness: ``K_r`` (N/m ×3, N·m/rad ×3), in the gains frame.
+        damping: ``b_r`` (N·s/m ×3, N·m·s/rad ×3); defaults are critical for the default inertia.
+        mass: ``m`` of ``I_r`` (kg): the virtual end-effector mass.
+        inertia: Rotational part of ``I_r`` about the tcp in tcp axes (kg·m²): 3 diagonal entries or 9
+            row-major entries of a symmetric positive definite matrix.
+        kp: Proportional PD gain on ``F_net`` (dimensionless).
+        kd: Derivative PD gain on ``F_net`` (s).
+    """
+
+    stiffness: tuple[float, ...] = (1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0)
+    damping: tuple[float, ...] = (141.42, 141.42, 141.42, 3.1623, 3.1623, 3.1623)
+    mass: float = 5.0
+    inertia: tuple[float, ...] = (0.05, 0.05, 0.05)
+    kp: tuple[float, ...] = (1.0,) * 6
+    kd: tuple[float, ...] = (0.0,) * 6
+
+    @classmethod
+    def critically_damped(
+        cls, stiffness, mass: float = 5.0, inertia=(0.05, 0.05, 0.05), zeta: float = 1.0, **kw
+    ) -> ComplianceGains:
+        """Gains with ``b_i = 2 ζ sqrt(K_i m_i)`` (``m_i`` = mass, or the diagonal of the inertia)."""
+        K = tuple(float(k) for k in stiffness)
+        diag = list(inertia[:3]) if len(inertia) == 3 else [inertia[0], inertia[4], inertia[8]]
+        m = [mass] * 3 + diag
+        b = tuple(2.0 * zeta * math.sqrt(k * mi) for k, mi in zip(K, m, strict=True))
+        return cls(stiffness=K, damping=b, mass=float(mass), inertia=tuple(inertia), **kw)
+
+    def inertia_matrix(self) -> np.ndarray:
+        """The rotational inertia as ``(3, 3)``."""
+        a = np.asarray(self.inertia, float)
+        return np.diag(a) if a.size == 3 else a.reshape(3, 3)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the field for wrong lengths, non-finite or out-of-range values."""
+        for name in ("stiffness", "damping", "kp", "kd"):
+            v = getattr(self, name)
+            check(len(v) == 6 and _finite(v) and min(v) >= 0, f"ComplianceGains.{name}", v, "6 finite values >= 0")
+        check(_finite([self.mass]) and self.mass > 0, "ComplianceGains.mass", self.mass, "a finite mass > 0 kg")
+        I = np.asarray(self.inertia, float)  # noqa: E741
+        ok = I.size in (3, 9) and np.isfinite(I).all()
+        if ok:
+            Im = self.inertia_matrix()
+            ok = bool(np.allclose(Im, Im.T) and np.linalg.eigvalsh(Im).min() > 0)
+        check(ok, "ComplianceGains.inertia", self.inertia, "3 diagonal or 9 entries of an SPD matrix (kg·m²)")
+
+
+@dataclass
+class ComplianceConfig(Config):
+    """Controller structure and numerics (gains are per world; these are shared).
+
+    Attributes:
+        cycle: Control cycle Δt (s); RSI runs at 4 ms.
+        mapping: ``"fd"`` (forward dynamics, Eq 3.7–3.8) or ``"jacobian"`` (Eq 3.9–3.10).
+        integrator: ``"rk4"`` or ``"semi_implicit_euler"`` (see the module docstring for the choice).
+        iterations: Virtual integration steps per cycle.
+        dt_virtual: Virtual step (s); 0 means ``cycle / iterations`` (real-time consistent). Any other value
+            time-scales the virtual dynamics by ``iterations·dt_virtual/cycle`` (FZI-style decoupling).
+        joint_damping: Velocity damping ``c`` (1/s) on the virtual joints (fd) or twist (jacobian).
+        gains_frame: Axes of ``K_r, b_r, k_p, k_d`` and of the PD: ``"tool"`` (tcp frame) or ``"base"``.
+        wrench_frame: Axes of ``F_sens`` and ``F_d``: ``"tool"`` or ``"base"``.
+        force_substitution: Remove the spring component co-linear with ``F_d`` (§3.2.1).
+        link_mass: Virtual mass of each link (kg) for ``mapping="fd"``.
+        link_inertia: Virtual isotropic inertia of each link (kg·m²) for ``mapping="fd"``.
+        velocity_scale: Fraction of the model's joint speed limits allowed on the command.
+        limit_margin: Distance (rad) kept from each joint position limit.
+        dls_threshold: Smallest singular value of ``J`` below which least squares are damped.
+        dls_lambda: Maximum damping ``λ`` (reached at a singular value of 0).
+        on_bad_input: ``"raise"`` (``ValueError`` naming the input) or ``"hold"`` (flag the world in
+            ``state.fault`` and hold its command; no host synchronization, for loops on the GPU).
+        gains: Initial gains of every world.
+    """
+
+    cycle: float = 0.004
+    mapping: str = "fd"
+    integrator: str = "rk4"
+    iterations: int = 1
+    dt_virtual: float = 0.0
+    joint_damping: float = 0.0
+    gains_frame: str = "tool"
+    wrench_frame: str = "tool"
+    force_substitution: bool = True
+    link_mass: float = DEFAULT_LINK_MASS
+    link_inertia: float = DEFAULT_LINK_INERTIA
+    velocity_scale: float = 1.0
+    limit_margin: float = 0.01
+    dls_threshold: float = 0.05
+    dls_lambda: float = 0.05
+    on_bad_input: str = "raise"
+    gains: ComplianceGains = field(default_factory=ComplianceGains)
+
+    @property
+    def dt(self) -> float:
+        """The virtual integration step (s)."""
+        return self.dt_virtual if self.dt_virtual > 0 else self.cycle / self.iterations
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field and value."""
+        super().validate()
+        c = "ComplianceConfig"
+        check(_finite([self.cycle]) and self.cycle > 0, f"{c}.cycle", self.cycle, "a finite cycle > 0 s")
+        check(self.mapping in MAPPINGS, f"{c}.mapping", self.mapping, f"one of {MAPPINGS}")
+        check(self.integrator in INTEGRATORS, f"{c}.integrator", self.integrator, f"one of {INTEGRATORS}")
+        check(isinstance(self.iterations, int) and self.iterations >= 1, f"{c}.iterations", self.iterations, ">= 1")
+        check(_finite([self.dt_virtual]) and self.dt_virtual >= 0, f"{c}.dt_virtual", self.dt_virtual, ">= 0 s")
+        check(
+            _finite([self.joint_damping]) and self.joint_damping >= 0, f"{c}.joint_damping", self.joint_damping, ">= 0"
+        )
+        check(self.gains_frame in FRAMES, f"{c}.gains_frame", self.gains_frame, f"one of {FRAMES}")
+        check(self.wrench_frame in FRAMES, f"{c}.wrench_frame", self.wrench_frame, f"one of {FRAMES}")
+        for name in ("link_mass", "link_inertia", "dls_threshold", "dls_lambda"):
+            v = getattr(self, name)
+            check(_finite([v]) and v > 0, f"{c}.{name}", v, "a finite value > 0")
+        check(0 < self.velocity_scale <= 1, f"{c}.velocity_scale", self.velocity_scale, "in (0, 1]")
+        check(_finite([self.limit_margin]) and self.limit_margin >= 0, f"{c}.limit_margin", self.limit_margin, ">= 0")
+        check(self.on_bad_input in ("raise", "hold"), f"{c}.on_bad_input", self.on_bad_input, "'raise' or 'hold'")
+
+
+@dataclass
+class ComplianceState:
+    """Per-world state of the virtual robot (all tensors have the world index first).
+
+    Attributes:
+        q: Virtual joint positions = the last command ``(B, 6)`` (rad).
+        u: Integrated velocity: ``q̇`` (fd) or the tcp twist ``[v; ω]`` in base axes (jacobian) ``(B, 6)``.
+        qd: Commanded joint velocity of the last cycle, ``Δq_cmd / Δt`` ``(B, 6)``.
+        T_base_tcp: Virtual tcp pose at the start of the last step ``(B, 4, 4)``.
+        twist: Virtual tcp twist ``[v; ω]`` (base axes) at the start of the last step ``(B, 6)``.
+        F_net: Net wrench (gains frame) at the start of the last step ``(B, 6)``.
+        F_ctrl: PD output (gains frame) at the start of the last step ``(B, 6)``.
+        has_prev: Whether ``F_net`` holds a previous value for the PD derivative ``(B,)``.
+        fault: Worlds held after bad input or a non-finite result, until :meth:`ComplianceController.reset`.
+        limited: Worlds whose command was clipped by a joint position or velocity limit in the last step.
+        steps: Number of steps taken.
+    """
+
+    q: torch.Tensor
+    u: torch.Tensor
+    qd: torch.Tensor
+    T_base_tcp: torch.Tensor
+    twist: torch.Tensor
+    F_net: torch.Tensor
+    F_ctrl: torch.Tensor
+    has_prev: torch.Tensor
+    fault: torch.Tensor
+    limited: torch.Tensor
+    steps: int = 0
+
+
+def damped_pinv(J: torch.Tensor, threshold: float, lam: float) -> torch.Tensor:
+    """Damped least-squares inverse ``Jᵀ (J Jᵀ + λ² 1)⁻¹`` ``(B, 6, 6)``.
+
+    ``λ² = (1 − (σ_min/threshold)²) lam²`` below ``threshold`` and 0 above it (Nakamura–Hanafusa /
+    Maciejewski), so it is the exact inverse away from singularities.
+    """
+    ev, V = torch.linalg.eigh(J @ J.mT)  # σ_i², ascending
+    ev = ev.clamp_min(0.0)
+    s2 = ev[..., :1]
+    lam2 = torch.where(s2 < threshold**2, (1.0 - s2 / threshold**2) * lam**2, torch.zeros_like(s2))
+    return J.mT @ (V / (ev + lam2)[..., None, :]) @ V.mT
+
+
+def _rot6(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``[R a; R b]`` for 6-vectors ``w = [a; b]``."""
+    return torch.cat([(R @ w[..., :3, None])[..., 0], (R @ w[..., 3:, None])[..., 0]], -1)
+
+
+class _Cycle:
+    """Inputs held over one cycle (zero-order hold) and the PD derivative of its first evaluation."""
+
+    def __init__(self, X_d: torch.Tensor, F_sens: torch.Tensor, F_d: torch.Tensor):
+        self.X_d, self.F_sens, self.F_d = X_d, F_sens, F_d
+        self.D_term: torch.Tensor | None = None
+        self.first: dict[str, torch.Tensor] = {}
+
+
+class ComplianceController:
+    """The compliance step of §3.2 for ``n_envs`` worlds on one device (see the module docstring).
+
+    Args:
+        model: The arm (kinematics, limits, tool geometry); default :func:`cfw_learn.load_kr10`.
+        config: Structure and numerics; ``config.gains`` initializes every world.
+        n_envs: Number of worlds ``B``.
+        device: ``auto|cpu|cuda[:N]`` or a resolved :class:`~cfw_learn.Device`.
+        dtype: ``torch.float64`` (default) or ``torch.float32``.
+
+    Example::
+
+        ctrl = ComplianceController(load_kr10("sander"), ComplianceConfig(), n_envs=4)
+        state = ctrl.reset(q0)                      # (4, 6)
+        q_cmd = ctrl.step(state, T_base_target, F_sens, F_d)
+    """
+
+    def __init__(
+        self,
+        model: RobotModel | None = None,
+        config: ComplianceConfig | None = None,
+        n_envs: int = 1,
+        device: str | Device | None = "cpu",
+        dtype: torch.dtype = torch.float64,
+    ):
+        self.config = config or ComplianceConfig()
+        self.config.validate()
+        if not isinstance(n_envs, int) or n_envs < 1:
+            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+        self.model = model or load_kr10()
+        self.n_envs = n_envs
+        self.device = resolve_device(device)
+        self.dtype = dtype
+        cfg, g = self.config, self.config.gains
+        vm = virtual_model(self.model, g.mass, g.inertia_matrix(), cfg.link_mass, cfg.link_inertia)
+        self.fd = ForwardDynamics(vm, self.device, dtype)
+        self.kinematics = self.fd.kinematics
+        tk = {"dtype": dtype, "device": self.device.torch}
+        self._q_lo = torch.as_tensor(self.model.q_lower + cfg.limit_margin, **tk)
+        self._q_hi = torch.as_tensor(self.model.q_upper - cfg.limit_margin, **tk)
+        self._qd_max = torch.as_tensor(self.model.qd_max * cfg.velocity_scale, **tk)
+        self._eye4 = torch.eye(4, **tk)
+        B = n_envs
+        self.stiffness = torch.zeros(B, 6, **tk)
+        self.damping = torch.zeros(B, 6, **tk)
+        self.kp = torch.zeros(B, 6, **tk)
+        self.kd = torch.zeros(B, 6, **tk)
+        self.mass = torch.ones(B, **tk)
+        self.inertia = torch.eye(3, **tk).repeat(B, 1, 1)
+        self._inertia_inv = self.inertia.clone()
+        self._pd_reset = torch.zeros(B, dtype=torch.bool, device=self.device.torch)
+        self.set_gains(g)
+        if abs(cfg.dt * cfg.iterations - cfg.cycle) > 1e-12 * cfg.cycle:
+            log.info(
+                "virtual time runs %.3g× real time (dt_virtual·iterations/cycle)", cfg.dt * cfg.iterations / cfg.cycle
+            )
+
+    # -- gains ---------------------------------------------------------------------------------------
+    def _envs(self, env_ids) -> torch.Tensor:
+        if env_ids is None:
+            return torch.arange(self.n_envs, device=self.device.torch)
+        ids = torch.as_tensor(env_ids, device=self.device.torch).long().reshape(-1)
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.n_envs):
+            raise ValueError(f"env_ids must lie in [0, {self.n_envs}), got {ids.tolist()}")
+        return ids
+
+    def _per_env(self, value, name: str, shape: tuple[int, ...], n: int) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(value, float) if not isinstance(value, torch.Tensor) else value)
+        t = t.to(dtype=self.dtype, device=self.device.torch)
+        if tuple(t.shape) == shape:
+            t = t.expand(n, *shape)
+        if tuple(t.shape) != (n, *shape):
+            raise ValueError(
+                f"{name} must have shape {shape} or ({n}, {', '.join(map(str, shape))}), got {tuple(t.shape)}"
+            )
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be finite, got {t.tolist()}")
+        return t
+
+    def set_gains(
+        self,
+        gains: ComplianceGains | None = None,
+        env_ids=None,
+        *,
+        stiffness=None,
+        damping=None,
+        mass=None,
+        inertia=None,
+        kp=None,
+        kd=None,
+    ) -> None:
+        """Set the gains of some worlds (all by default) from a gain set and/or per-world tensors.
+
+        Per-field arguments take shapes ``(6,)``/``(n, 6)`` (``mass``: ``()``/``(n,)``; ``inertia``:
+        ``(3, 3)``/``(n, 3, 3)``) with ``n = len(env_ids)`` and override ``gains``. The PD derivative of the
+        changed worlds restarts (bumpless switching).
+
+        Raises:
+            ValueError: invalid ids, shapes, or values (negative gains, non-positive or non-SPD inertia).
+        """
+        ids = self._envs(env_ids)
+        n = ids.numel()
+        if gains is not None:
+            gains.validate()
+            stiffness = gains.stiffness if stiffness is None else stiffness
+            damping = gains.damping if damping is None else damping
+            mass = gains.mass if mass is None else mass
+            inertia = gains.inertia_matrix() if inertia is None else inertia
+            kp = gains.kp if kp is None else kp
+            kd = gains.kd if kd is None else kd
+        for name, v in (("stiffness", stiffness), ("damping", damping), ("kp", kp), ("kd", kd)):
+            if v is not None:
+                t = self._per_env(v, name, (6,), n)
+                if bool((t < 0).any()):
+                    raise ValueError(f"{name} must be >= 0, got {t.tolist()}")
+                getattr(self, name)[ids] = t
+        if mass is not None:
+            t = self._per_env(mass, "mass", (), n)
+            if bool((t <= 0).any()):
+                raise ValueError(f"mass must be > 0 kg, got {t.tolist()}")
+            self.mass[ids] = t
+        if inertia is not None:
+            t = self._per_env(inertia, "inertia", (3, 3), n)
+            sym = torch.allclose(t, t.mT, atol=1e-12)
+            if not sym or bool((torch.linalg.eigvalsh(t)[:, 0] <= 0).any()):
+                raise ValueError(f"inertia must be symmetric positive definite (kg·m²), got {t.tolist()}")
+            self.inertia[ids] = t
+            self._inertia_inv[ids] = torch.linalg.inv(t)
+        self._pd_reset[ids] = True
+
+    # -- state ---------------------------------------------------------------------------------------
+    def _batch(self, x, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        B = self.n_envs
+        if isinstance(x, torch.Tensor):
+            t = x.detach().to(dtype=self.dtype, device=self.device.torch)
+        else:
+            try:
+                t = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.dtype, device=self.device.torch)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{name} must be a numeric array of shape ({B}, {shape})") from e
+        if tuple(t.shape) == shape:
+            t = t.expand(B, *shape)
+        if tuple(t.shape) != (B, *shape):
+            want = f"({B}, {', '.join(map(str, shape))})"
+            raise ValueError(f"{name} must have shape {want} or {shape}, got {tuple(t.shape)}")
+        return t
+
+    def reset(self, q0, env_ids=None, state: ComplianceState | None = None) -> ComplianceState:
+        """Start (or restart some worlds of) the virtual robot at joint positions ``q0`` at rest.
+
+        Args:
+            q0: ``(B, 6)`` or ``(6,)`` (or ``(len(env_ids), 6)`` when restarting some worlds), within limits.
+            env_ids: Worlds to restart in ``state``; ``None`` restarts all.
+            state: Existing state to update in place; ``None`` creates one (then ``env_ids`` must be ``None``).
+
+        Raises:
+            ValueError: ``q0`` has the wrong shape, is not finite or lies outside the joint limits.
+        """
+        ids = self._envs(env_ids)
+        q0 = self._per_env(q0, "q0", (6,), ids.numel())
+        if bool(((q0 < self._q_lo) | (q0 > self._q_hi)).any()):
+            raise ValueError(
+                f"q0 must lie within the joint limits minus limit_margin: [{self._q_lo.tolist()}, "
+                f"{self._q_hi.tolist()}], got {q0.tolist()}"
+            )
+        if state is None:
+            if env_ids is not None:
+                raise ValueError("env_ids needs an existing state")
+            B, tk = self.n_envs, {"dtype": self.dtype, "device": self.device.torch}
+            z6 = torch.zeros(B, 6, **tk)
+            flag = torch.zeros(B, dtype=torch.bool, device=self.device.torch)
+            state = ComplianceState(
+                q0.clone(), z6.clone(), z6.clone(), self._eye4.repeat(B, 1, 1), z6.clone(), z6.clone(),
+                z6.clone(), flag.clone(), flag.clone(), flag.clone(),
+            )  # fmt: skip
+        state.q[ids] = q0
+        for t in (state.u, state.qd, state.twist, state.F_net, state.F_ctrl):
+            t[ids] = 0.0
+        state.has_prev[ids] = False
+        state.fault[ids] = False
+        state.limited[ids] = False
+        state.T_base_tcp[ids] = self.kinematics.fk(q0)[:, -1]
+        return state
+
+    def tcp_pose(self, q) -> torch.Tensor:
+        """``T_base_tcp`` ``(B, 4, 4)`` of joint positions ``q`` (the one FK, :class:`cfw_learn.Kinematics`)."""
+        return self.kinematics.fk(q)[..., -1, :, :]
+
+    # -- the law -------------------------------------------------------------------------------------
+    def net_wrench(self, dX, twist, F_sens, F_d) -> torch.Tensor:
+        """``F_net = K_r ⊙ ΔX_sub − b_r ⊙ Ẋ + F_sens + F_d`` ``(B, 6)``, all in the gains frame (Fig 3.3)."""
+        F_sp = self.stiffness * dX
+        if self.config.force_substitution:
+            parts = []
+            for sl in (slice(0, 3), slice(3, 6)):
+                fd = F_d[:, sl]
+                n = fd.norm(dim=-1, keepdim=True)
+                nh = torch.where(n > 1e-9, fd / n.clamp_min(1e-300), torch.zeros_like(fd))
+                sp = F_sp[:, sl]
+                parts.append(sp - (sp * nh).sum(-1, keepdim=True) * nh)
+            F_sp = torch.cat(parts, -1)
+        return F_sp - self.damping * twist + F_sens + F_d
+
+    def _to_gains_frame(self, R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        if cfg.wrench_frame == cfg.gains_frame:
+            return w
+        return _rot6(R, w) if cfg.wrench_frame == "tool" else _rot6(R.mT, w)
+
+    def control_wrench(self, cyc: _Cycle, dX, twist_g, R) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(F_net, F_ctrl)`` in the gains frame; the PD derivative is formed at the first call of a cycle."""
+        F_net = self.net_wrench(dX, twist_g, self._to_gains_frame(R, cyc.F_sens), self._to_gains_frame(R, cyc.F_d))
+        if cyc.D_term is None:
+            prev = cyc.first["F_net_prev"]
+            use = cyc.first["has_prev"][:, None]
+            cyc.D_term = torch.where(use, self.kd * (F_net - prev) / self.config.cycle, torch.zeros_like(F_net))
+        return F_net, self.kp * F_net + cyc.D_term
+
+    def _derivative(self, cyc: _Cycle, q: torch.Tensor, u: torch.Tensor):
+        """Right-hand side at ``(q, u)``: returns ``(qdot_of, udot)`` with ``qdot_of(u) = q̇``."""
+        cfg = self.config
+        frames, J = self.kinematics.fk_jacobian(q)
+        T = frames[:, -1]
+        R = T[:, :3, :3]
+        if cfg.mapping == "fd":
+            twist = (J @ u[..., None])[..., 0]
+        else:
+            twist = u
+        if cfg.gains_frame == "tool":
+            dX = pose_error(T, cyc.X_d, frame="e")
+            twist_g = _rot6(R.mT, twist)
+        else:
+            dX = pose_error(T, cyc.X_d, frame="base")
+            twist_g = twist
+        F_net, F_ctrl = self.control_wrench(cyc, dX, twist_g, R)
+        F_base = _rot6(R, F_ctrl) if cfg.gains_frame == "tool" else F_ctrl
+        if "T" not in cyc.first:
+            cyc.first.update(T=T, twist=twist, F_net=F_net, F_ctrl=F_ctrl, J=J)
+        if cfg.mapping == "fd":
+            qdd, _, _ = self.fd.from_frames(
+                frames.contiguous(), u.contiguous(), F_base.contiguous(), self.mass, self.inertia
+            )
+            if cfg.joint_damping > 0:
+                qdd = qdd - cfg.joint_damping * u
+            return (lambda v: v), qdd
+        # Jacobian mapping: Ẍ = I_r⁻¹ F_ctrl (base axes), q̇ = J⁺ Ẋ.
+        acc_lin = F_base[:, :3] / self.mass[:, None]
+        Iinv_base = R @ self._inertia_inv @ R.mT
+        acc_rot = (Iinv_base @ F_base[:, 3:, None])[..., 0]
+        udot = torch.cat([acc_lin, acc_rot], -1)
+        if cfg.joint_damping > 0:
+            udot = udot - cfg.joint_damping * u
+        Jp = damped_pinv(J, cfg.dls_threshold, cfg.dls_lambda)
+        return (lambda v: (Jp @ v[..., None])[..., 0]), udot
+
+    def integrate(self, deriv, x: torch.Tensor, u: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """One virtual step of ``ẋ = qdot_of(u), u̇ = f(x, u)`` with the configured scheme."""
+        if self.config.integrator == "semi_implicit_euler":
+            qdot_of, a = deriv(x, u)
+            u1 = u + dt * a
+            return x + dt * qdot_of(u1), u1
+        f1, a1 = deriv(x, u)
+        v1 = f1(u)
+        f2, a2 = deriv(x + 0.5 * dt * v1, u + 0.5 * dt * a1)
+        v2 = f2(u + 0.5 * dt * a1)
+        f3, a3 = deriv(x + 0.5 * dt * v2, u + 0.5 * dt * a2)
+        v3 = f3(u + 0.5 * dt * a2)
+        f4, a4 = deriv(x + dt * v3, u + dt * a3)
+        v4 = f4(u + dt * a3)
+        return x + dt / 6 * (v1 + 2 * v2 + 2 * v3 + v4), u + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+
+    def limit_command(self, q_prev: torch.Tensor, q_new: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clip ``q_new`` to the joint speed limits (per cycle) and the position limits; ``(q, limited)``."""
+        step = self._qd_max * self.config.cycle
+        dq = torch.maximum(torch.minimum(q_new - q_prev, step), -step)
+        q = torch.maximum(torch.minimum(q_prev + dq, self._q_hi), self._q_lo)
+        return q, (q != q_new).any(-1)
+
+    # -- input checks --------------------------------------------------------------------------------
+    def check_inputs(self, state: ComplianceState, **named: torch.Tensor) -> torch.Tensor:
+        """Worlds with non-finite inputs (or a non-rigid pose); raises in ``on_bad_input="raise"`` mode.
+
+        Args:
+            state: The state (its ``fault`` is updated in ``"hold"`` mode).
+            named: Batched inputs by name; ``(B, 4, 4)`` entries are also checked for a rigid transform.
+
+        Returns:
+            ``(B,)`` bool of worlds with bad input in this call.
+        """
+        bad = torch.zeros(self.n_envs, dtype=torch.bool, device=self.device.torch)
+        why = {}
+        for name, t in named.items():
+            b = ~torch.isfinite(t).reshape(self.n_envs, -1).all(-1)
+            if t.shape[1:] == (4, 4):
+                R = torch.nan_to_num(t[:, :3, :3])
+                ortho = (R.mT @ R - torch.eye(3, dtype=t.dtype, device=t.device)).abs().amax((-1, -2))
+                row = (torch.nan_to_num(t[:, 3]) - self._eye4[3]).abs().amax(-1)
+                b = b | (ortho > 1e-5) | (row > 1e-9)
+            why[name] = b
+            bad = bad | b
+        if self.config.on_bad_input == "raise":
+            for name, b in why.items():
+                if bool(b.any()):
+                    i = int(torch.nonzero(b)[0])
+                    what = "a rigid transform (orthonormal R, last row 0 0 0 1)" if named[name].ndim == 3 else "finite"
+                    raise ValueError(f"{name}[{i}] must be {what}, got {named[name][i].tolist()}")
+        else:
+            state.fault |= bad
+        return bad
+
+    # -- the step ------------------------------------------------------------------------------------
+    def step(self, state: ComplianceState, X_d, F_sens, F_d=None) -> torch.Tensor:
+        """One control cycle for all worlds; updates ``state`` in place.
+
+        Args:
+            state: From :meth:`reset`.
+            X_d: Desired tcp pose ``T_base_target`` ``(B, 4, 4)`` or ``(4, 4)``.
+            F_sens: Measured wrench on the tool at the tcp ``(B, 6)`` or ``(6,)`` (``wrench_frame`` axes).
+            F_d: Desired wrench of the tool on the environment ``(B, 6)``/``(6,)``; ``None`` = 0.
+                Both wrenches are held over the cycle in their own frame (zero-order hold).
+
+        Returns:
+            ``q_cmd`` ``(B, 6)`` (rad): within position limits, steps within speed limits; held for faulted
+            worlds (never NaN).
+
+        Raises:
+            ValueError: bad shapes; non-finite or non-rigid inputs when ``on_bad_input="raise"``.
+        """
+        cfg = self.config
+        X_d = self._batch(X_d, "X_d", (4, 4))
+        F_sens = self._batch(F_sens, "F_sens", (6,))
+        F_d = torch.zeros_like(F_sens) if F_d is None else self._batch(F_d, "F_d", (6,))
+        bad = self.check_inputs(state, X_d=X_d, F_sens=F_sens, F_d=F_d)
+        if cfg.on_bad_input == "hold":  # keep the arithmetic finite; these worlds are held below
+            X_d = torch.where(bad[:, None, None], self._eye4, X_d)
+            F_sens = torch.where(bad[:, None], 0.0, F_sens)
+            F_d = torch.where(bad[:, None], 0.0, F_d)
+        cyc = _Cycle(X_d, F_sens, F_d)
+        cyc.first.update(F_net_prev=state.F_net, has_prev=state.has_prev & ~self._pd_reset)
+        q0, u = state.q, state.u
+        q = q0
+        for _ in range(cfg.iterations):
+            q, u = self.integrate(lambda x, v: self._derivative(cyc, x, v), q, u, cfg.dt)
+        q_new, limited = self.limit_command(q0, q)
+        if cfg.mapping == "fd":
+            u = torch.maximum(torch.minimum(u, self._qd_max), -self._qd_max)
+            at_hi = (q_new >= self._q_hi) & (u > 0)
+            at_lo = (q_new <= self._q_lo) & (u < 0)
+            u = torch.where(at_hi | at_lo, 0.0, u)
+        else:
+            J0 = cyc.first["J"]
+            u = torch.where(limited[:, None], (J0 @ ((q_new - q0) / cfg.cycle)[..., None])[..., 0], u)
+        nonfinite = ~(torch.isfinite(q_new).all(-1) & torch.isfinite(u).all(-1))
+        if cfg.on_bad_input == "raise" and bool(nonfinite.any()):
+            log.warning("non-finite virtual state in worlds %s: holding them", torch.nonzero(nonfinite)[:, 0].tolist())
+        fault = state.fault | nonfinite
+        state.fault = fault
+        q_new = torch.where(fault[:, None], q0, q_new)
+        u = torch.where(fault[:, None], 0.0, u)
+        state.qd = (q_new - q0) / cfg.cycle
+        state.q, state.u = q_new, u
+        f = cyc.first
+        state.T_base_tcp, state.twist, state.F_ctrl = f["T"], f["twist"], f["F_ctrl"]
+        state.F_net = torch.where(fault[:, None], 0.0, f["F_net"])
+        state.has_prev = ~fault
+        state.limited = limited & ~fault
+        state.steps += 1
+        self._pd_reset.zero_()
+        return q_new.clone()
+
+    def with_config(self, **changes) -> ComplianceController:
+        """A new controller with some config fields replaced (same model, worlds, device, dtype)."""
+        return ComplianceController(
+            self.model, dataclasses.replace(self.config, **changes), self.n_envs, self.device, self.dtype
+        )

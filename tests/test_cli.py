@@ -32,13 +32,19 @@ def test_info_json(tmp_path):
 
 def test_demo_json_writes_outputs(tmp_path):
     out = tmp_path / "demo"
-    r = cfw("demo", "--json", "--out", str(out), "--set", "batch=256", "--set", "trajectory_steps=10")
+    r = cfw(
+        "demo", "--json", "--out", str(out), "--set", "batch=256", "--set", "trajectory_steps=10",
+        "--set", "contact_seconds=1.5",
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert m["batch"] == 256 and m["device"] == "cpu"
     assert m["warp_vs_torch"]["frames_max_abs"] < 1e-6
     assert m["warp_vs_mujoco"]["tcp_pos_max_abs_m"] < 1e-9
-    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf"):
+    # compliance step: force control against 1e3/1e4/1e5 N/m springs, 20 N target (bars: issue 3 tests)
+    assert [w["env_stiffness"] for w in m["compliance"]["worlds"]] == [1e3, 1e4, 1e5]
+    assert m["compliance"]["worlds"][1]["final_force_error"] < 0.5 and m["compliance"]["faults"] == 0
+    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf", "contact_force.png"):
         assert (out / name).is_file(), name
     assert yaml.safe_load((out / "config.yaml").read_text())["batch"] == 256
     from cfw_learn import viz
@@ -56,7 +62,7 @@ def test_default_out_and_human_output(tmp_path):
 
 
 def test_config_file_and_rerun_flag(tmp_path):
-    (tmp_path / "c.yaml").write_text("batch: 8\ntrajectory_steps: 3\nmujoco_checks: 2\n")
+    (tmp_path / "c.yaml").write_text("batch: 8\ntrajectory_steps: 3\nmujoco_checks: 2\ncontact_seconds: 0\n")
     rrd = tmp_path / "x.rrd"
     r = cfw(
         "demo",

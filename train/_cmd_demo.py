@@ -1,4 +1,8 @@
-"""``cfw demo``: the main job on CPU defaults — load the KR10, run batched FK/Jacobian, record it."""
+"""``cfw demo``: the main job on CPU defaults.
+
+Load the KR10, run batched FK/Jacobian on the device and record it; then a quick compliance step (force
+control against spring environments, force plot PNG).
+"""
 
 from __future__ import annotations
 
@@ -26,6 +30,9 @@ class DemoConfig(Config):
         seed: RNG seed.
         trajectory_steps: Samples of the recorded joint-space motion.
         mujoco_checks: Configurations cross-checked against MuJoCo.
+        contact_seconds: Simulated time of the compliance step (force control against springs); 0 skips it.
+        contact_stiffness: One world per environment stiffness (N/m) in the compliance step.
+        target_force: Desired contact force of the compliance step (N).
     """
 
     batch: int = 4096
@@ -33,6 +40,9 @@ class DemoConfig(Config):
     seed: int = 0
     trajectory_steps: int = 100
     mujoco_checks: int = 64
+    contact_seconds: float = 3.0
+    contact_stiffness: tuple[float, ...] = (1e3, 1e4, 1e5)
+    target_force: float = 20.0
 
     def validate(self) -> None:
         """Check ranges."""
@@ -40,6 +50,9 @@ class DemoConfig(Config):
         check(self.tool in TOOLS, "tool", self.tool, f"one of {sorted(TOOLS)}")
         check(self.trajectory_steps >= 2, "trajectory_steps", self.trajectory_steps, "an integer >= 2")
         check(0 <= self.mujoco_checks <= self.batch, "mujoco_checks", self.mujoco_checks, "0..batch")
+        check(self.contact_seconds >= 0, "contact_seconds", self.contact_seconds, "seconds >= 0")
+        check(all(k > 0 for k in self.contact_stiffness), "contact_stiffness", self.contact_stiffness, "values > 0")
+        check(self.target_force > 0, "target_force", self.target_force, "> 0 N")
 
 
 def _timed(fn, *args, repeat: int = 3):
@@ -106,6 +119,15 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
     if ctx.rerun is not None:
         recorded = _record(ctx, model, t, F_traj, J_traj)
 
+    contact = None
+    if cfg.contact_seconds > 0:
+        from controllers import run_contact_demo
+
+        log.info("compliance step: %.1f s of force control against %s N/m", cfg.contact_seconds, cfg.contact_stiffness)
+        contact = run_contact_demo(
+            ctx.device, ctx.out, cfg.contact_seconds, tuple(cfg.contact_stiffness), cfg.target_force
+        )
+
     return {
         "tool": cfg.tool,
         "batch": cfg.batch,
@@ -124,6 +146,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         },
         "trajectory_tcp_path_length_m": float(np.linalg.norm(np.diff(F_traj[:, -1, :3, 3], axis=0), axis=1).sum()),
         "rerun_written": recorded,
+        "compliance": contact,
     }
 
 

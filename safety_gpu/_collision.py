@@ -1,0 +1,278 @@
+"""Collision check (world voxels ∩ reserved voxels) and speed & separation monitoring (thesis Fig 5.3).
+
+One thread per occupancy word (the OR of all sensors' bitmaps). For each occupied voxel:
+
+* **broad phase** — the sweep's run list gives the segments whose reserved voxels contain this voxel;
+  the first one ``≥ k_cur`` is a hit of the static baseline, and it is a candidate if it lies in the
+  dynamic window ``[k_cur, k_end)``;
+* **narrow phase** (default) — from the candidate on, the segment's capsule instances are tested exactly
+  against the box bounding the voxel's points (the sub-voxel extent, 1/8 voxel resolution) instead of the
+  whole cube; the first segment that hits is the collision (``atomic_min``). Every point of the voxel lies
+  in that box and the box lies in the cube, so the answer is still conservative, just tighter;
+* **separation** — a lower bound of the voxel's distance to the robot's capsules at the current ``q``
+  (centre distance − radius − half diagonal), minimum by ``atomic_min``.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cfw_learn import warp_module
+
+from ._geometry import WorldCapsules, point_segment_dist2, segment_box_dist2
+from ._grid import Occupancy
+from ._swept import I_KCUR, I_KEND, NO_INDEX, TrajectorySweep
+
+wp = warp_module()
+
+H_DYN, H_STATIC, H_COUNT = range(3)
+N_HITS = 4
+_FAR = 1.0e9
+
+
+@dataclass(frozen=True)
+class SSMZones:
+    """Speed & separation zones: the closest obstacle within ``distance_m[i]`` limits the speed to ``scale[i]``.
+
+    Zones are sorted by distance; beyond the last zone the scale is 1. A scale of 0 is a protective stop.
+    The distance is a lower bound of the gap between an occupied voxel's cube and the robot's capsules.
+
+    Attributes:
+        distance_m: Zone outer radii (m), strictly increasing, each in ``(0, 10]``.
+        scale: Speed scale inside each zone, each in ``[0, 1]``, non-decreasing outward.
+    """
+
+    distance_m: tuple[float, ...] = (0.5, 1.0)
+    scale: tuple[float, ...] = (0.25, 0.5)
+
+    def __post_init__(self) -> None:
+        d, s = tuple(self.distance_m), tuple(self.scale)
+        if len(d) != len(s) or len(d) > 8:
+            raise ValueError(f"ssm zones: distance_m and scale must have the same length <= 8, got {d}, {s}")
+        ok = all(isinstance(x, int | float) and math.isfinite(x) and 0 < x <= 10 for x in d)
+        if not ok or any(b <= a for a, b in zip(d, d[1:], strict=False)):
+            raise ValueError(f"ssm zones: distance_m = {d}: expected strictly increasing radii in (0, 10] m")
+        ok = all(isinstance(x, int | float) and math.isfinite(x) and 0 <= x <= 1 for x in s)
+        if not ok or any(b < a for a, b in zip(s, s[1:], strict=False)):
+            raise ValueError(f"ssm zones: scale = {s}: expected non-decreasing scales in [0, 1]")
+        object.__setattr__(self, "distance_m", tuple(float(x) for x in d))
+        object.__setattr__(self, "scale", tuple(float(x) for x in s))
+
+    @property
+    def reach_m(self) -> float:
+        """The outermost zone radius (0 without zones)."""
+        return self.distance_m[-1] if self.distance_m else 0.0
+
+    def speed_scale(self, distance: float) -> float:
+        """Scale for the closest-obstacle distance ``distance`` (m); NaN → 0 (stop)."""
+        if not isinstance(distance, int | float) or math.isnan(distance):
+            return 0.0
+        for d, s in zip(self.distance_m, self.scale, strict=True):
+            if distance < d:
+                return s
+        return 1.0
+
+
+@wp.func
+def _box_hits_capsule(c: wp.vec3, h: wp.vec3, a: wp.vec3, b: wp.vec3, radius: float) -> bool:
+    d2 = point_segment_dist2(c, a, b)
+    r_in = radius + wp.min(h[0], wp.min(h[1], h[2]))
+    if d2 <= r_in * r_in:
+        return True
+    r_out = radius + wp.length(h)
+    if d2 > r_out * r_out:
+        return False
+    return segment_box_dist2(a - c, b - c, h) <= radius * radius
+
+
+@wp.func
+def _axis_span(m: wp.uint32) -> wp.vec2:
+    lo = wp.float32(8.0)
+    hi = wp.float32(0.0)
+    for e in range(8):
+        if (m >> wp.uint32(e)) & wp.uint32(1) != wp.uint32(0):
+            lo = wp.min(lo, float(e))
+            hi = float(e + 1)
+    return wp.vec2(lo, hi)
+
+
+@wp.func
+def _first_exact(
+    k_from: int,
+    k_to: int,
+    c: wp.vec3,
+    h: wp.vec3,
+    inst_a: wp.array(dtype=wp.vec3),
+    inst_b: wp.array(dtype=wp.vec3),
+    inst_r: wp.array(dtype=float),
+    seg_begin: wp.array(dtype=wp.int32),
+) -> int:
+    for k in range(k_from, k_to + 1):
+        for i in range(seg_begin[k], seg_begin[k + 1]):
+            if _box_hits_capsule(c, h, inst_a[i], inst_b[i], inst_r[i]):
+                return k
+    return NO_INDEX
+
+
+@wp.kernel
+def _collision_kernel(
+    # Model:
+    head: wp.array(dtype=wp.int32),
+    runs: wp.array(dtype=wp.vec3i),
+    n_samples: int,
+    origin: wp.vec3,
+    voxel: float,
+    dims: wp.vec3i,
+    inst_a: wp.array(dtype=wp.vec3),
+    inst_b: wp.array(dtype=wp.vec3),
+    inst_r: wp.array(dtype=float),
+    seg_begin: wp.array(dtype=wp.int32),
+    narrow: int,
+    # Data in:
+    bits_in: wp.array2d(dtype=wp.uint32),
+    extent_in: wp.array2d(dtype=wp.uint32),
+    istate_in: wp.array(dtype=wp.int32),
+    cap_a_in: wp.array(dtype=wp.vec3),
+    cap_b_in: wp.array(dtype=wp.vec3),
+    cap_r_in: wp.array(dtype=float),
+    cap_lo_in: wp.array(dtype=wp.vec3),
+    cap_hi_in: wp.array(dtype=wp.vec3),
+    n_caps: int,
+    ssm_reach: float,
+    write_hits: int,
+    # Data out:
+    hits_out: wp.array(dtype=wp.int32),
+    min_dist_out: wp.array(dtype=float),
+    hit_bits_out: wp.array(dtype=wp.uint32),
+):
+    w = wp.tid()
+    word = wp.uint32(0)
+    for s in range(bits_in.shape[0]):
+        word = word | bits_in[s, w]
+    if word == wp.uint32(0):
+        return
+    k0 = istate_in[I_KCUR]
+    k1 = wp.min(istate_in[I_KEND], n_samples - 1) - 1
+    half = 0.5 * voxel
+    hdiag = half * 1.7320508
+    lo = cap_lo_in[0] - wp.vec3(ssm_reach + hdiag)
+    hi = cap_hi_in[0] + wp.vec3(ssm_reach + hdiag)
+    n_vox = dims[0] * dims[1] * dims[2]
+    for bit in range(32):
+        if (word >> wp.uint32(bit)) & wp.uint32(1) != wp.uint32(0):
+            v = w * 32 + bit
+            if v < n_vox:
+                best_dyn = int(NO_INDEX)
+                best_static = int(NO_INDEX)
+                ix = v % dims[0]
+                iy = (v // dims[0]) % dims[1]
+                iz = v // (dims[0] * dims[1])
+                cell = origin + wp.vec3(float(ix), float(iy), float(iz)) * voxel
+                bc = wp.vec3(0.0)
+                bh = wp.vec3(0.0)
+                if narrow != 0:
+                    m = wp.uint32(0)
+                    for s in range(bits_in.shape[0]):
+                        if (bits_in[s, w] >> wp.uint32(bit)) & wp.uint32(1) != wp.uint32(0):
+                            m = m | extent_in[s, v]
+                    sx = _axis_span(m & wp.uint32(0xFF))
+                    sy = _axis_span((m >> wp.uint32(8)) & wp.uint32(0xFF))
+                    sz = _axis_span((m >> wp.uint32(16)) & wp.uint32(0xFF))
+                    blo = cell + wp.vec3(sx[0], sy[0], sz[0]) * (voxel / 8.0)
+                    bhi = cell + wp.vec3(sx[1], sy[1], sz[1]) * (voxel / 8.0)
+                    bc = 0.5 * (blo + bhi)
+                    bh = 0.5 * (bhi - blo)
+                r = head[v]
+                while r >= 0:
+                    run = runs[r]
+                    if run[1] >= k0:
+                        cand = wp.max(run[0], k0)
+                        best_static = wp.min(best_static, cand)
+                        if cand <= k1 and cand < best_dyn:
+                            if narrow != 0:
+                                e = _first_exact(cand, wp.min(wp.min(run[1], k1), best_dyn - 1), bc, bh, inst_a,
+                                                 inst_b, inst_r, seg_begin)  # fmt: skip
+                                best_dyn = wp.min(best_dyn, e)
+                            else:
+                                best_dyn = cand
+                    r = run[2]
+                if best_static < NO_INDEX:
+                    wp.atomic_min(hits_out, H_STATIC, best_static)
+                if best_dyn < NO_INDEX:
+                    wp.atomic_min(hits_out, H_DYN, best_dyn)
+                    wp.atomic_add(hits_out, H_COUNT, 1)
+                    if write_hits != 0:
+                        wp.atomic_or(hit_bits_out, w, wp.uint32(1) << wp.uint32(bit))
+                if ssm_reach > 0.0:
+                    c = cell + wp.vec3(half)
+                    inside = c[0] >= lo[0] and c[1] >= lo[1] and c[2] >= lo[2]
+                    inside = inside and c[0] <= hi[0] and c[1] <= hi[1] and c[2] <= hi[2]
+                    if inside:
+                        dmin = float(_FAR)
+                        for k in range(n_caps):
+                            dk = wp.sqrt(point_segment_dist2(c, cap_a_in[k], cap_b_in[k])) - cap_r_in[k] - hdiag
+                            dmin = wp.min(dmin, dk)
+                        wp.atomic_min(min_dist_out, 0, wp.max(dmin, 0.0))
+
+
+class CollisionBuffers:
+    """Device outputs of one collision check: hits ``(4,)`` int32, min distance ``(1,)``, hit bitmap."""
+
+    def __init__(self, n_words: int, device: str):
+        self.hits = wp.zeros(N_HITS, dtype=wp.int32, device=device)
+        self.min_dist = wp.zeros(1, dtype=float, device=device)
+        self.hit_bits = wp.zeros(n_words, dtype=wp.uint32, device=device)
+        self._init_hits = wp.array(np.array([NO_INDEX, NO_INDEX, 0, 0], np.int32), dtype=wp.int32, device=device)
+        self._init_dist = wp.array(np.array([_FAR], np.float32), dtype=float, device=device)
+
+    def reset(self, hit_bits: bool = False) -> None:
+        """Initialize for a new check (capturable: device-to-device copies and a memset)."""
+        wp.copy(self.hits, self._init_hits)
+        wp.copy(self.min_dist, self._init_dist)
+        if hit_bits:
+            self.hit_bits.zero_()
+
+
+def check_collision(
+    sweep: TrajectorySweep,
+    occ: Occupancy,
+    istate: wp.array,
+    capsules: WorldCapsules,
+    out: CollisionBuffers,
+    ssm_reach: float = 0.0,
+    record_hits: bool = False,
+    narrow: bool = True,
+) -> None:
+    """Launch the collision + separation check (no host synchronization; results stay in ``out``).
+
+    Args:
+        sweep: The trajectory sweep (run lists).
+        occ: World occupancy (all sensors are OR-ed).
+        istate: The window state of :mod:`._swept` (``k_cur``, ``k_end`` set by the window kernels).
+        capsules: Capsules at the current ``q`` (row 0 is used).
+        out: Result buffers (reset here).
+        ssm_reach: Outermost SSM zone radius (m); 0 skips the separation distance.
+        record_hits: Also mark the colliding voxels in ``out.hit_bits``.
+        narrow: Refine candidates with the exact capsule test against the voxels' sub-voxel boxes.
+
+    Raises:
+        ValueError: Mismatched grids/devices or a bad ``ssm_reach``.
+    """
+    if occ.grid != sweep.grid:
+        raise ValueError("occupancy and sweep must use the same VoxelGrid")
+    if not (isinstance(ssm_reach, int | float) and math.isfinite(ssm_reach) and 0 <= ssm_reach <= 10):
+        raise ValueError(f"ssm_reach = {ssm_reach!r}: expected a distance in [0, 10] m")
+    d = sweep.device.warp
+    out.reset(record_hits)
+    origin, voxel, dims = sweep.grid.wp_params()
+    wp.launch(
+        _collision_kernel,
+        dim=sweep.grid.n_words,
+        inputs=[sweep.head, sweep.runs, sweep.n_samples, origin, voxel, dims, sweep.inst_a, sweep.inst_b, sweep.inst_r,
+                sweep.seg_begin_dev, int(narrow), occ.bits, occ.extent, istate, capsules.a,
+                capsules.b, capsules.r, capsules.lo, capsules.hi, capsules.n_caps, float(ssm_reach),
+                int(record_hits)],
+        outputs=[out.hits, out.min_dist, out.hit_bits],
+        device=d,
+    )  # fmt: skip

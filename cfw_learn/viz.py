@@ -406,7 +406,11 @@ def log_voxels(
         raise ValueError(f"fill_mode must be 'solid', 'major_wireframe' or 'dense_wireframe', got {fill_mode!r}")
     half = np.full((1, 3), 0.5 * float(voxel_size))
     c = _colors(colors, len(ctr))
-    rec.log(_entity(entity), rr.Boxes3D(centers=ctr, half_sizes=half, colors=c, fill_mode=fill_mode))
+    mode = {"solid": "Solid", "major_wireframe": "MajorWireframe", "dense_wireframe": "DenseWireframe"}[fill_mode]
+    rec.log(
+        _entity(entity),
+        rr.Boxes3D(centers=ctr, half_sizes=half, colors=c, fill_mode=getattr(rr.components.FillMode, mode)),
+    )
 
 
 def log_scalars(rec: rr.RecordingStream, entity: str, values: Any) -> None:

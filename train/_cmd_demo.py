@@ -33,6 +33,7 @@ class DemoConfig(Config):
         contact_seconds: Simulated time of the compliance step (force control against springs); 0 skips it.
         contact_stiffness: One world per environment stiffness (N/m) in the compliance step.
         target_force: Desired contact force of the compliance step (N).
+        safety: Run the quick safety step (Table 5.2 at two speeds, own rerun recording).
     """
 
     batch: int = 4096
@@ -43,6 +44,7 @@ class DemoConfig(Config):
     contact_seconds: float = 3.0
     contact_stiffness: tuple[float, ...] = (1e3, 1e4, 1e5)
     target_force: float = 20.0
+    safety: bool = True
 
     def validate(self) -> None:
         """Check ranges."""
@@ -128,6 +130,13 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
             ctx.device, ctx.out, cfg.contact_seconds, tuple(cfg.contact_stiffness), cfg.target_force
         )
 
+    safety = None
+    if cfg.safety:
+        import safety_gpu
+
+        log.info("safety step: Table 5.2 at two speeds (dynamic swept volume, simulated depth camera)")
+        safety = safety_gpu.demo_step(ctx.device, ctx.out, ctx.out / "safety_demo.rrd")
+
     return {
         "tool": cfg.tool,
         "batch": cfg.batch,
@@ -147,6 +156,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         "trajectory_tcp_path_length_m": float(np.linalg.norm(np.diff(F_traj[:, -1, :3, 3], axis=0), axis=1).sum()),
         "rerun_written": recorded,
         "compliance": contact,
+        "safety": safety,
     }
 
 

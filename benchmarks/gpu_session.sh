@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# One GPU-machine session for every benchmark that needs a GPU (see ../shared/GPU.md for installing the
+# wheels first):   export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh [steps...]
+# Steps (default all): tests kin fd safety envs. Each step is time-limited and never stops the others.
+set -u
+OUT=${OUT:-runs/gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+steps=${*:-tests kin fd safety envs}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
+for s in $steps; do
+  echo "=== $s"
+  case $s in
+    tests) timeout 150 python3 -m pytest -q -p no:cacheprovider -x tests/test_kinematics.py tests/test_device.py \
+             tests/test_forward_dynamics.py tests/test_compliance.py tests/test_safety_grid.py tests/test_safety_collision.py -k "device or cuda or mujoco" 2>&1 | tail -8 \
+             | tee "$OUT/pytest_cuda.txt" ;;
+    kin) timeout 90 python3 benchmarks/kinematics.py --device cuda --sizes 1 1000 65536 1048576 \
+             --out "$OUT/bench_kinematics_cuda.json" 2>&1 | tail -8 ;;
+    fd) timeout 170 python3 benchmarks/forward_dynamics.py --device cuda --out "$OUT" 2>&1 | tail -30 ;;
+    safety) timeout 170 python3 -m train.cli safety bench --device cuda --set baseline_cycles=30 --out /tmp/safety_bench --json \
+             > "$OUT/safety_bench.json" 2> "$OUT/safety_bench.log"; tail -5 "$OUT/safety_bench.log" ;;
+    envs) timeout 300 python3 -m train.cli bench envs --device cuda --out /tmp/envs_bench --json \
+             > "$OUT/envs_bench.json" 2> "$OUT/envs_bench.log"; tail -5 "$OUT/envs_bench.log" ;;
+  esac
+done
+ls -la "$OUT"

@@ -4,7 +4,8 @@
     python benchmarks/kinematics.py --device cuda --sizes 1 1000 65536 1048576
 
 ``warp_*`` rows include input validation (one device sync); ``warp_f32_launch_only`` is the
-``validate=False`` path with preallocated outputs. Each figure is the best of ``--repeat`` timed calls after a warm-up (kernel compile/cache load);
+``validate=False`` path with preallocated outputs. Each figure is the best of ``--repeat`` timed calls
+after a warm-up (kernel compile/cache load);
 CUDA timings synchronize the device. MuJoCo runs single-threaded on the CPU in every case
 (``mj_kinematics`` + ``mj_comPos`` + ``mj_jacSite`` per configuration).
 """
@@ -101,7 +102,7 @@ def main() -> None:
         qt = torch.as_tensor(q, dtype=torch.float32, device=dev.torch)
         out = (torch.empty((B, 11, 4, 4), dtype=torch.float32, device=dev.torch),
                torch.empty((B, 6, 6), dtype=torch.float32, device=dev.torch))  # fmt: skip
-        t = _best(lambda: kin.fk_jacobian(qt, validate=False, out=out), args.repeat, sync)
+        t = _best(lambda kin=kin, qt=qt, out=out: kin.fk_jacobian(qt, validate=False, out=out), args.repeat, sync)
         row["warp_f32_launch_only"] = {"s": t, "per_s": B / t}
         if B <= args.mujoco_max:
             t = _best(lambda q=q: _mujoco_loop(model, q), max(1, min(args.repeat, 3)), lambda: None)

@@ -22,6 +22,21 @@ def kinematics(path: str, title: str) -> str:
     return "\n".join(out)
 
 
+def forward_dynamics(path: str, title: str) -> str:
+    """Table of FD evaluations/s (and controller world-steps/s) per implementation and world count."""
+    rows = json.load(open(path))["rows"]
+    rate = {(r["impl"], r["dtype"], r["n"]): r.get("evals_per_s", r.get("env_steps_per_s")) for r in rows}
+    impls = list(dict.fromkeys((r["impl"], r["dtype"]) for r in rows))
+    ns = sorted({r["n"] for r in rows})
+    out = [f"**{title}** — evaluations/s (`ctrl_*`: controller world-steps/s)", ""]
+    out.append("| implementation | dtype | " + " | ".join(f"n = {n:,}" for n in ns) + " |")
+    out.append("|---|---|" + "---:|" * len(ns))
+    for im, dt in impls:
+        cells = [f"{rate[(im, dt, n)]:.3g}" if (im, dt, n) in rate else "–" for n in ns]
+        out.append(f"| {im} | {dt} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
     kind, path, title = sys.argv[1:4]
-    print({"kinematics": kinematics}[kind](path, title))
+    print({"kinematics": kinematics, "fd": forward_dynamics}[kind](path, title))

@@ -1,1 +1,80 @@
-"""envs — see DESIGN.md (being built)."""
+"""envs — gymnasium environments around the compliant KR10, batched on the device.
+
+Public API (see docs/ENVS.md):
+
+* :class:`ContactImpedanceEnv` — ``cfw/ContactImpedance-v0`` (registered with gymnasium on import):
+  press the tool against an environment of 1e3–1e7 N/m, reach and hold a desired force while following a
+  path; the action sets the normal-axis impedance (stiffness, damping ratio, virtual mass, PD gains).
+* :class:`ContactImpedanceVectorEnv` — the same task for ``num_envs`` worlds as one batch of torch
+  tensors on the device (``gymnasium.vector.VectorEnv``, explicit autoreset mode).
+* :class:`SB3VecEnv` — stable-baselines3 adapter (one device→host copy per step).
+* :class:`ContactEnvConfig` and its parts; :data:`PARAM_NAMES`, :data:`OBS_NAMES`.
+* Tuning: :func:`tune_impedance` (grid + CEM over thousands of worlds), :func:`stability_map`,
+  :func:`evaluate_params`; the loop model :func:`sampled_kf_max` / :func:`stable_intervals` (root locus of
+  the sampled force loop), :func:`loop_step_response`, :func:`loop_poles`.
+* :func:`demo_step` — the small tuning sweep of ``cfw demo``.
+"""
+
+import gymnasium as _gym
+
+from ._config import (
+    PARAM_NAMES,
+    ContactEnvConfig,
+    EnvironmentConfig,
+    ImpedanceBounds,
+    LateralConfig,
+    MujocoConfig,
+    RewardConfig,
+    SensorConfig,
+    ServoConfig,
+    default_config,
+)
+from ._contact_env import ContactImpedanceEnv
+from ._core import OBS_NAMES, ContactBatch
+from ._demo import demo_step
+from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_max, stable_intervals
+from ._params import ImpedanceSpace
+from ._sb3 import SB3VecEnv
+from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
+from ._vector import ContactImpedanceVectorEnv
+
+ENV_ID = "cfw/ContactImpedance-v0"
+
+if ENV_ID not in _gym.registry:
+    _gym.register(
+        id=ENV_ID,
+        entry_point="envs._contact_env:ContactImpedanceEnv",
+        vector_entry_point="envs._vector:ContactImpedanceVectorEnv",
+        max_episode_steps=None,
+    )
+
+
+__all__ = [
+    "ENV_ID",
+    "OBS_NAMES",
+    "PARAM_NAMES",
+    "ContactBatch",
+    "ContactEnvConfig",
+    "ContactImpedanceEnv",
+    "ContactImpedanceVectorEnv",
+    "EnvironmentConfig",
+    "ImpedanceBounds",
+    "ImpedanceSpace",
+    "LateralConfig",
+    "LoopCase",
+    "MujocoConfig",
+    "RewardConfig",
+    "SB3VecEnv",
+    "SensorConfig",
+    "ServoConfig",
+    "TuneConfig",
+    "default_config",
+    "demo_step",
+    "evaluate_params",
+    "loop_poles",
+    "loop_step_response",
+    "sampled_kf_max",
+    "stability_map",
+    "stable_intervals",
+    "tune_impedance",
+]

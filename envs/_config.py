@@ -1,0 +1,376 @@
+"""Typed configuration of ``cfw/ContactImpedance-v0`` (see docs/ENVS.md for the meaning of every field).
+
+``default_config()`` is ``ContactEnvConfig()``; overrides come from ``Config.override`` / ``--set`` pairs,
+e.g. ``ContactEnvConfig().override(["plant=mujoco", "environment.stiffness=[1e4, 1e5]"])``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from cfw_learn import TOOLS, Config, check
+
+__all__ = [
+    "PARAM_NAMES",
+    "ContactEnvConfig",
+    "EnvironmentConfig",
+    "ImpedanceBounds",
+    "LateralConfig",
+    "MujocoConfig",
+    "RewardConfig",
+    "SensorConfig",
+    "ServoConfig",
+    "default_config",
+]
+
+PARAM_NAMES = ("stiffness", "damping_ratio", "mass", "kp", "kd")
+"""The impedance parameters of the normal (force-controlled) axis, in action order (all on a log10 scale)."""
+
+PLANTS = ("analytic", "mujoco")
+ACTION_MODES = ("fixed", "variable")
+PROFILES = ("step", "ramp", "sine", "random")
+AUTORESET = ("same_step", "next_step")
+
+
+def _fin(*v) -> bool:
+    return all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+
+
+def _pos(name: str, v) -> None:
+    check(_fin(v) and v > 0, name, v, "a finite number > 0")
+
+
+def _range(name: str, v, positive: bool = True) -> None:
+    ok = len(v) == 2 and _fin(*v) and v[0] <= v[1] and (not positive or v[0] > 0)
+    check(ok, name, v, f"[lo, hi] with {'0 < ' if positive else ''}lo <= hi, finite")
+
+
+@dataclass
+class SensorConfig(Config):
+    """The wrist F/T sensor along the contact normal.
+
+    Attributes:
+        stiffness: ``K_s`` (N/m); an industrial 6-axis sensor is ~1e7 N/m axially.
+        mass: Moving mass used only to set the sensor damping ``b_s = 2 ζ_s sqrt(K_s m_s)`` (kg).
+        damping_ratio: ``ζ_s``.
+        noise_std: White Gaussian noise on each force sample at ``rate`` (N).
+        lowpass: Apply the 3rd-order 90 Hz Butterworth of §6.1.1.2 at ``rate`` before the controller.
+        cutoff: Low-pass cut-off (Hz), below ``rate / 2``.
+        order: Low-pass order.
+        rate: Sensor sample rate (Hz); an integer multiple of the control rate (1 kHz = 4 samples/cycle).
+    """
+
+    stiffness: float = 1.0e7
+    mass: float = 0.25
+    damping_ratio: float = 0.05
+    noise_std: float = 0.1
+    lowpass: bool = True
+    cutoff: float = 90.0
+    order: int = 3
+    rate: float = 1000.0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        for k in ("stiffness", "mass", "rate", "cutoff"):
+            _pos(f"sensor.{k}", getattr(self, k))
+        check(_fin(self.damping_ratio) and self.damping_ratio >= 0, "sensor.damping_ratio", self.damping_ratio, ">= 0")
+        check(_fin(self.noise_std) and self.noise_std >= 0, "sensor.noise_std", self.noise_std, ">= 0 N")
+        check(self.cutoff < self.rate / 2, "sensor.cutoff", self.cutoff, f"< rate/2 = {self.rate / 2} Hz")
+        check(isinstance(self.order, int) and 1 <= self.order <= 8, "sensor.order", self.order, "an integer 1..8")
+
+
+@dataclass
+class ServoConfig(Config):
+    """Joint-servo lag of the position-controlled arm along the normal (analytic plant): a PT2.
+
+    The command computed in cycle ``k`` is interpolated linearly over cycle ``k + 1`` (the RSI transport
+    delay and fine interpolation); the tcp follows the interpolated command through
+    ``ω² / (s² + 2 ζ ω s + ω²)``.
+
+    Attributes:
+        omega: Servo bandwidth ``ω`` (rad/s).
+        zeta: Servo damping ratio.
+    """
+
+    omega: float = 2.0 * math.pi * 20.0
+    zeta: float = 0.9
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        _pos("servo.omega", self.omega)
+        _pos("servo.zeta", self.zeta)
+
+
+@dataclass
+class EnvironmentConfig(Config):
+    """The environment along the contact normal: a mass on a spring-damper (plate on a slide).
+
+    Attributes:
+        stiffness: ``[lo, hi]`` of ``K_e`` (N/m), drawn log-uniformly per episode (``lo == hi``: fixed).
+            1e3 ≈ soft plaster, 4e3 = the 2-spring environment simulator of Fig 3.13, 1e7 ≈ cast iron.
+        mass: ``m_e`` (kg).
+        damping_ratio: ``ζ_e`` with ``b_e = 2 ζ_e sqrt(K_e m_e)``.
+    """
+
+    stiffness: tuple[float, float] = (1.0e3, 1.0e7)
+    mass: float = 2.0
+    damping_ratio: float = 0.1
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        _range("environment.stiffness", self.stiffness)
+        _pos("environment.mass", self.mass)
+        check(
+            _fin(self.damping_ratio) and self.damping_ratio >= 0,
+            "environment.damping_ratio",
+            self.damping_ratio,
+            ">= 0",
+        )
+
+
+@dataclass
+class RewardConfig(Config):
+    """Reward weights and the instability limits (see docs/ENVS.md for the formula).
+
+    Attributes:
+        force_error: Weight of ``|F − F_d| / F_scale``.
+        overshoot: Weight of ``max(0, F − F_d) / F_scale`` (on top of the error).
+        oscillation: Weight of ``|ΔF| / F_scale`` per cycle (force rate).
+        contact_loss: Penalty per cycle without contact after the first contact.
+        path_error: Weight of the lateral path error in cm.
+        termination: One-off penalty when the episode ends on instability (plus ``force_error`` × the
+            remaining cycles, i.e. a full force error for the rest of the episode).
+        force_limit: Terminate when the contact force exceeds this (N).
+        velocity_limit: Terminate when the commanded tcp speed along the normal exceeds this (m/s).
+    """
+
+    force_error: float = 1.0
+    overshoot: float = 2.0
+    oscillation: float = 0.5
+    contact_loss: float = 1.0
+    path_error: float = 0.1
+    termination: float = 50.0
+    force_limit: float = 100.0
+    velocity_limit: float = 0.5
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        for k in ("force_error", "overshoot", "oscillation", "contact_loss", "path_error", "termination"):
+            v = getattr(self, k)
+            check(_fin(v) and v >= 0, f"reward.{k}", v, ">= 0")
+        _pos("reward.force_limit", self.force_limit)
+        _pos("reward.velocity_limit", self.velocity_limit)
+
+
+@dataclass
+class ImpedanceBounds(Config):
+    """``[lo, hi]`` of ``log10`` of each normal-axis parameter; an action of −1/+1 maps to lo/hi.
+
+    Attributes:
+        stiffness: Robot stiffness ``K_r`` (N/m). With force substitution (default) the spring co-linear
+            with ``F_d`` is removed, so ``K_r`` sets the damping ``b_r = 2 ζ sqrt(K_r m)`` (Eq 3.34 design).
+        damping_ratio: ``ζ`` of the robot impedance.
+        mass: Virtual mass ``m`` (kg).
+        kp: Proportional PD gain on the net wrench = the force gain ``K_f`` (dimensionless).
+        kd: Derivative PD gain (s).
+    """
+
+    stiffness: tuple[float, float] = (2.0, 6.0)
+    damping_ratio: tuple[float, float] = (-1.3, 2.0)
+    mass: tuple[float, float] = (-2.0, 4.0)
+    kp: tuple[float, float] = (-2.0, 2.0)
+    kd: tuple[float, float] = (-6.0, -1.0)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        for k in PARAM_NAMES:
+            _range(f"bounds.{k}", getattr(self, k), positive=False)
+            lo, hi = getattr(self, k)
+            check(-12 <= lo and hi <= 12, f"bounds.{k}", getattr(self, k), "log10 values within [-12, 12]")
+
+
+@dataclass
+class LateralConfig(Config):
+    """Fixed impedance of the axes that are not force-controlled (path following and orientation).
+
+    The lateral PD gain is ``k_p = m / mass`` so that the lateral effective mass stays ``mass`` whatever
+    virtual mass ``m`` the normal axis uses (``k_p`` divides the effective inertia).
+
+    Attributes:
+        stiffness: Translational stiffness (N/m).
+        mass: Effective lateral mass (kg).
+        damping_ratio: Lateral damping ratio.
+        rot_stiffness: Rotational stiffness (N·m/rad).
+        rot_damping: Rotational damping (N·m·s/rad).
+        inertia: Rotational virtual inertia (kg·m², diagonal).
+    """
+
+    stiffness: float = 2000.0
+    mass: float = 5.0
+    damping_ratio: float = 1.0
+    rot_stiffness: float = 50.0
+    rot_damping: float = 5.0
+    inertia: float = 0.05
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        for k in ("stiffness", "mass", "damping_ratio", "rot_stiffness", "rot_damping", "inertia"):
+            _pos(f"lateral.{k}", getattr(self, k))
+
+
+@dataclass
+class MujocoConfig(Config):
+    """The ``mujoco`` plant: KR10 in MuJoCo Warp pressing a plate on a spring-loaded slide.
+
+    Attributes:
+        timestep: Physics step (s); the control cycle must be an integer multiple.
+        plate_mass: Mass of the plate on the slide (kg).
+        servo_kp_scale: Factor on the MJCF position-servo stiffness (cfw_learn defaults).
+        contact_timeconst: MuJoCo ``solref`` time constant of the tool–plate contact (s), >= 2 timesteps.
+        nconmax: Contact buffer per world.
+        gravity: Gravity on (the tool weight then loads the ``ft`` sensor; ``contact`` is unaffected).
+        sensor: ``"contact"`` (the tip–plate contact wrench: an F/T sensor with ideal tool weight and inertia
+            compensation) or ``"ft"`` (MuJoCo's wrist force/torque sensor, tool inertia included).
+    """
+
+    timestep: float = 0.001
+    plate_mass: float = 2.0
+    servo_kp_scale: float = 30.0
+    contact_timeconst: float = 0.002
+    nconmax: int = 8
+    gravity: bool = False
+    sensor: str = "contact"
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field."""
+        _pos("mujoco.timestep", self.timestep)
+        _pos("mujoco.plate_mass", self.plate_mass)
+        _pos("mujoco.servo_kp_scale", self.servo_kp_scale)
+        check(
+            _fin(self.contact_timeconst) and self.contact_timeconst >= 2 * self.timestep,
+            "mujoco.contact_timeconst",
+            self.contact_timeconst,
+            f">= 2 timesteps = {2 * self.timestep} s",
+        )
+        check(isinstance(self.nconmax, int) and self.nconmax >= 1, "mujoco.nconmax", self.nconmax, "an integer >= 1")
+        check(self.sensor in ("contact", "ft"), "mujoco.sensor", self.sensor, "'contact' or 'ft'")
+
+
+@dataclass
+class ContactEnvConfig(Config):
+    """``cfw/ContactImpedance-v0``: press the tool on an environment, hold a force, follow a path.
+
+    Attributes:
+        plant: ``"analytic"`` (1-DOF §3.3 model along the normal) or ``"mujoco"`` (6-DOF KR10, MuJoCo Warp).
+        action_mode: ``"fixed"`` (the first action of an episode sets its parameters) or ``"variable"``.
+        profile: Force reference: ``"step"``, ``"ramp"``, ``"sine"`` or ``"random"`` (one of the three per
+            episode).
+        target_force: ``[lo, hi]`` of the target force (N), uniform per episode.
+        ramp_time: Ramp duration of the ``ramp`` profile (s).
+        sine_amplitude: Amplitude of the ``sine`` profile as a fraction of the target.
+        sine_frequency: Frequency of the ``sine`` profile (Hz).
+        path_speed: Speed of the desired tcp along the surface (m/s).
+        episode_seconds: Episode length (s); truncation after ``episode_seconds / cycle`` steps.
+        cycle: Control cycle (s); RSI runs at 4 ms.
+        tool: Tool preset on the F/T sensor.
+        force_substitution: Remove the spring co-linear with ``F_d`` (§3.2.1).
+        mapping: Controller mapping (``"fd"`` or ``"jacobian"``).
+        integrator: Controller integrator (``"semi_implicit_euler"`` or ``"rk4"``).
+        observe_stiffness: Put ``log10 K_e`` (normalized) into the observation (a known material).
+        invalid_action: ``"raise"`` (``ValueError`` on NaN/inf actions) or ``"clip"`` (NaN → the range centre,
+            ±inf → the bounds; counted in ``info["invalid_action"]``). Finite actions are always clipped to
+            ``[-1, 1]``.
+        autoreset_mode: Vector env: ``"same_step"`` (final obs in ``info``) or ``"next_step"`` (gymnasium's
+            default).
+        sensor: F/T sensor model.
+        servo: Joint-servo lag (analytic plant).
+        environment: Environment stiffness range and its mass/damping.
+        reward: Reward weights and limits.
+        bounds: Action → parameter ranges.
+        lateral: Fixed lateral impedance.
+        mujoco: MuJoCo plant options.
+    """
+
+    plant: str = "analytic"
+    action_mode: str = "fixed"
+    profile: str = "step"
+    target_force: tuple[float, float] = (20.0, 20.0)
+    ramp_time: float = 0.2
+    sine_amplitude: float = 0.25
+    sine_frequency: float = 2.0
+    path_speed: float = 0.02
+    episode_seconds: float = 1.0
+    cycle: float = 0.004
+    tool: str = "sander"
+    force_substitution: bool = True
+    mapping: str = "fd"
+    integrator: str = "semi_implicit_euler"
+    observe_stiffness: bool = True
+    invalid_action: str = "raise"
+    autoreset_mode: str = "same_step"
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    bounds: ImpedanceBounds = field(default_factory=ImpedanceBounds)
+    lateral: LateralConfig = field(default_factory=LateralConfig)
+    mujoco: MujocoConfig = field(default_factory=MujocoConfig)
+
+    @property
+    def max_steps(self) -> int:
+        """Steps per episode."""
+        return max(1, round(self.episode_seconds / self.cycle))
+
+    @property
+    def substeps(self) -> int:
+        """Sensor samples (analytic) or physics steps (mujoco) per control cycle."""
+        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
+        return max(1, round(self.cycle / dt))
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the bad field and value."""
+        super().validate()
+        check(self.plant in PLANTS, "plant", self.plant, f"one of {PLANTS}")
+        check(self.action_mode in ACTION_MODES, "action_mode", self.action_mode, f"one of {ACTION_MODES}")
+        check(self.profile in PROFILES, "profile", self.profile, f"one of {PROFILES}")
+        _range("target_force", self.target_force)
+        for k in ("ramp_time", "sine_frequency", "episode_seconds", "cycle"):
+            _pos(k, getattr(self, k))
+        check(
+            _fin(self.sine_amplitude) and 0 <= self.sine_amplitude < 1,
+            "sine_amplitude",
+            self.sine_amplitude,
+            "in [0, 1)",
+        )
+        check(_fin(self.path_speed) and self.path_speed >= 0, "path_speed", self.path_speed, ">= 0 m/s")
+        check(self.tool in TOOLS, "tool", self.tool, f"one of {sorted(TOOLS)}")
+        check(self.mapping in ("fd", "jacobian"), "mapping", self.mapping, "'fd' or 'jacobian'")
+        check(
+            self.integrator in ("semi_implicit_euler", "rk4"),
+            "integrator",
+            self.integrator,
+            "'semi_implicit_euler' or 'rk4'",
+        )
+        check(self.invalid_action in ("raise", "clip"), "invalid_action", self.invalid_action, "'raise' or 'clip'")
+        check(self.autoreset_mode in AUTORESET, "autoreset_mode", self.autoreset_mode, f"one of {AUTORESET}")
+        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
+        n = self.cycle / dt
+        where = "sensor.rate" if self.plant == "analytic" else "mujoco.timestep"
+        check(abs(n - round(n)) < 1e-9 * n and round(n) >= 1, where, 1 / dt if self.plant == "analytic" else dt,
+              f"an integer number of samples per cycle of {self.cycle} s")  # fmt: skip
+        check(
+            self.reward.force_limit > self.target_force[1],
+            "reward.force_limit",
+            self.reward.force_limit,
+            f"> the largest target force {self.target_force[1]} N",
+        )
+
+
+def default_config(**overrides) -> ContactEnvConfig:
+    """``ContactEnvConfig()`` with keyword overrides of top-level fields, validated."""
+    import dataclasses
+
+    cfg = dataclasses.replace(ContactEnvConfig(), **overrides)
+    cfg.validate()
+    return cfg

@@ -1,0 +1,121 @@
+"""PNG plots of the tuning results (matplotlib, no display)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_history", "plot_responses", "plot_stability_map"]
+
+
+def _figure(w: float, h: float):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), dpi=110)
+
+
+def plot_stability_map(smap: dict, path: str | Path) -> Path:
+    """Simulated classes as coloured cells, with the loop model's root-locus boundary and 10 % contour."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    rk, rt = np.asarray(smap["stiffness_ratio"]), np.asarray(smap["time_ratio"])
+    sim = np.asarray(smap["simulated"], float)
+    rho = np.asarray(smap["spectral_radius"], float)
+    osp = np.asarray(smap["predicted_overshoot"], float)
+    fig = _figure(7.2, 5.6)
+    ax = fig.add_subplot()
+    cmap = ListedColormap(["#7fc97f", "#fdc086", "#e7298a"])
+    ax.pcolormesh(rk, rt, sim, cmap=cmap, vmin=-0.5, vmax=2.5, shading="nearest", alpha=0.85)
+    RK, RT = np.meshgrid(rk, rt)
+    if np.nanmin(rho) < 1 < np.nanmax(rho):
+        ax.contour(RK, RT, np.log(rho), levels=[0.0], colors="k", linewidths=2.0)
+    osp = np.where(osp < 0, 10.0, osp)
+    if np.nanmin(osp) < 0.1 < np.nanmax(osp):
+        ax.contour(RK, RT, osp, levels=[0.1], colors="k", linestyles="--", linewidths=1.5)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("robot / environment stiffness  K_r / K_e")
+    ax.set_ylabel("robot / environment response time  τ_r / τ_e")
+    ax.set_title(
+        f"Stability map, K_e = {smap['env_stiffness']:.0e} N/m, ζ = {smap['zeta']:g}, K_f = {smap['kp']:g}\n"
+        f"cells: simulated env; lines: root-locus model (agreement {100 * smap['agreement']:.0f} %)",
+        fontsize=9,
+    )
+    handles = [Patch(color=cmap(i), label=lab) for i, lab in enumerate(smap["classes"])]
+    handles += [
+        Line2D([], [], color="k", lw=2, label="root locus: pole on |z| = 1"),
+        Line2D([], [], color="k", ls="--", lw=1.5, label="model overshoot 10 %"),
+    ]
+    ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_responses(tune: dict, path: str | Path) -> Path:
+    """Force step responses of the tuned parameters, one line per environment stiffness."""
+    fig = _figure(7.2, 4.4)
+    ax = fig.add_subplot()
+    T = tune["cycle_s"]
+    F = tune["target_force_N"]
+    for row in tune["per_stiffness"]:
+        y = np.asarray(row["response"])
+        t = (np.arange(len(y)) + 1) * T
+        ok = "✓" if row["meets_spec"] else "✗"
+        ax.plot(t, y, lw=1.2, label=f"K_e = {row['env_stiffness']:.0e} N/m {ok}")
+    ax.axhline(F, color="k", lw=0.8, ls="--")
+    ax.axhspan(F * 0.98, F * 1.02, color="0.85", zorder=0)
+    ax.axhline(F * 1.1, color="r", lw=0.6, ls=":")
+    ax.axvline(tune["spec"]["settling_time_s"], color="r", lw=0.6, ls=":")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("contact force [N]")
+    ax.set_title("Tuned impedance: 0→F step (grey: ±2 % band; red: 10 % overshoot, 0.3 s)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_history(tune: dict, path: str | Path) -> Path:
+    """Best cost per stiffness after the grid (iteration 0) and each CEM iteration."""
+    fig = _figure(6.4, 4.0)
+    ax = fig.add_subplot()
+    h = np.asarray(tune["history"])
+    for j, row in enumerate(tune["per_stiffness"]):
+        ax.plot(np.arange(len(h)), h[:, j], "o-", ms=3, label=f"{row['env_stiffness']:.0e} N/m")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration (0 = grid)")
+    ax.set_ylabel("best cost")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
+    """Force responses of the PPO policy (solid) and the interpolated best fixed parameters (dashed)."""
+    fig = _figure(7.2, 4.4)
+    ax = fig.add_subplot()
+    for i, row in enumerate(ev["per_stiffness"]):
+        c = f"C{i}"
+        for key, ls in (("force_policy", "-"), ("force_fixed", "--")):
+            y = np.asarray(ev[key][i])
+            ax.plot((np.arange(len(y)) + 1) * cycle, y, ls, color=c, lw=1.1,
+                    label=f"{row['env_stiffness']:.0e} N/m" if ls == "-" else None)  # fmt: skip
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("contact force [N]")
+    ax.set_title("Held-out stiffnesses: PPO variable impedance (solid) vs best fixed (dashed)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path

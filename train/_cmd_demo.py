@@ -34,6 +34,7 @@ class DemoConfig(Config):
         contact_stiffness: One world per environment stiffness (N/m) in the compliance step.
         target_force: Desired contact force of the compliance step (N).
         safety: Run the quick safety step (Table 5.2 at two speeds, own rerun recording).
+        tuning: Run the quick impedance-tuning step (small ``cfw tune impedance`` sweep, stability-map PNG).
     """
 
     batch: int = 4096
@@ -45,6 +46,7 @@ class DemoConfig(Config):
     contact_stiffness: tuple[float, ...] = (1e3, 1e4, 1e5)
     target_force: float = 20.0
     safety: bool = True
+    tuning: bool = True
 
     def validate(self) -> None:
         """Check ranges."""
@@ -137,6 +139,13 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         log.info("safety step: Table 5.2 at two speeds (dynamic swept volume, simulated depth camera)")
         safety = safety_gpu.demo_step(ctx.device, ctx.out, ctx.out / "safety_demo.rrd")
 
+    tuning = None
+    if cfg.tuning:
+        import envs
+
+        log.info("tuning step: a small impedance sweep over environment stiffnesses (analytic plant)")
+        tuning = envs.demo_step(ctx.device, ctx.out)
+
     return {
         "tool": cfg.tool,
         "batch": cfg.batch,
@@ -157,6 +166,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         "rerun_written": recorded,
         "compliance": contact,
         "safety": safety,
+        "tuning": tuning,
     }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from cfw_learn import cuda_device_count, load_kr10, resolve_device
@@ -21,3 +22,29 @@ def device(request):
 def kr10():
     """The KR10 R1100 sixx without a tool."""
     return load_kr10()
+
+
+@pytest.fixture
+def random_contact_params():
+    """Factory ``(n, rng_or_seed) -> controllers.ContactParams``: random §3.3 robot–sensor–environment sets.
+
+    Ranges: masses 0.1–5 kg, robot/environment stiffness 1e3–1e4 N/m, sensor stiffness 1e3–10^7.5 N/m.
+    """
+    import controllers
+
+    def make(n: int, rng=0):
+        rng = np.random.default_rng(rng)
+        return controllers.ContactParams(
+            m_r=rng.uniform(0.5, 5, n),
+            K_r=rng.uniform(1e3, 1e4, n),
+            b_r=rng.uniform(10, 200, n),
+            m_s=rng.uniform(0.1, 1, n),
+            K_s=10 ** rng.uniform(3, 7.5, n),
+            b_s=rng.uniform(1, 200, n),
+            m_e=rng.uniform(0.5, 5, n),
+            K_e=rng.uniform(1e3, 1e4, n),
+            b_e=rng.uniform(1, 200, n),
+            b_1=rng.uniform(0, 50, n),
+        )
+
+    return make

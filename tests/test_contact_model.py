@@ -12,22 +12,6 @@ import scipy.signal
 import controllers as ctl
 
 
-def _random_params(n: int, seed: int = 0) -> ctl.ContactParams:
-    rng = np.random.default_rng(seed)
-    return ctl.ContactParams(
-        m_r=rng.uniform(0.5, 5, n),
-        K_r=rng.uniform(1e3, 1e4, n),
-        b_r=rng.uniform(10, 200, n),
-        m_s=rng.uniform(0.1, 1, n),
-        K_s=10 ** rng.uniform(3, 7.5, n),
-        b_s=rng.uniform(1, 200, n),
-        m_e=rng.uniform(0.5, 5, n),
-        K_e=rng.uniform(1e3, 1e4, n),
-        b_e=rng.uniform(1, 200, n),
-        b_1=rng.uniform(0, 50, n),
-    )
-
-
 def _matrices(p: ctl.ContactParams, i: int):
     """Mass, damping, stiffness matrices of Eq 3.18–3.20 written out by hand (element i)."""
     g = {
@@ -54,8 +38,8 @@ def _match(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return b[col]
 
 
-def test_polynomials_equal_dynamic_stiffness_determinant_and_solution():
-    p = _random_params(50, seed=1)
+def test_polynomials_equal_dynamic_stiffness_determinant_and_solution(random_contact_params):
+    p = random_contact_params(50, 1)
     P = ctl.contact_polynomials(p)
     assert P.D6.shape == (50, 7) and P.N4.shape == (50, 5) and P.N3.shape == (50, 4) and P.N2.shape == (50, 3)
     rng = np.random.default_rng(2)
@@ -92,8 +76,8 @@ def test_closed_loop_poles_equal_state_space_eigenvalues(K_f):
         np.testing.assert_allclose(_match(ev[i], poles[i]), ev[i], rtol=1e-8, err_msg=f"contact_state_space, case {i}")
 
 
-def test_closed_loop_poles_match_eig_for_a_random_batch():
-    p = _random_params(500, seed=3)
+def test_closed_loop_poles_match_eig_for_a_random_batch(random_contact_params):
+    p = random_contact_params(500, 3)
     K_f = np.random.default_rng(4).uniform(0, 20, 500)
     poles = ctl.closed_loop_poles(p, K_f)
     ev = np.linalg.eigvals(ctl.contact_state_space(p, K_f).A)
@@ -168,9 +152,9 @@ def test_adjusted_model_eq_3_37_against_eq_3_35_integration():
     np.testing.assert_allclose(Y[:, 0], ref.y[0], atol=1e-6 * np.max(np.abs(ref.y[0])), err_msg="x_e")
 
 
-def test_discrete_lti_torch_step_equals_numpy():
+def test_discrete_lti_torch_step_equals_numpy(random_contact_params):
     torch = pytest.importorskip("torch")
-    p = _random_params(8, seed=5)
+    p = random_contact_params(8, 5)
     sys = ctl.DiscreteLTI(ctl.contact_state_space(p, 2.0), 1e-4)
     tsys = sys.to_torch("cpu")
     x = np.zeros((8, 6))

@@ -49,21 +49,10 @@ def test_kf_max_equals_brute_force_for_thesis_cases(n_springs):
     )
 
 
-def test_kf_max_batched_thousands_in_one_call():
+def test_kf_max_batched_thousands_in_one_call(random_contact_params):
     rng = np.random.default_rng(0)
     n = 3000
-    p = ctl.ContactParams(
-        m_r=rng.uniform(0.5, 5, n),
-        K_r=rng.uniform(1e3, 1e4, n),
-        b_r=rng.uniform(10, 200, n),
-        m_s=rng.uniform(0.1, 1, n),
-        K_s=10 ** rng.uniform(3, 7.5, n),
-        b_s=rng.uniform(1, 200, n),
-        m_e=rng.uniform(0.5, 5, n),
-        K_e=rng.uniform(1e3, 1e4, n),
-        b_e=rng.uniform(1, 200, n),
-        b_1=rng.uniform(0, 50, n),
-    )
+    p = random_contact_params(n, rng)
     gm = ctl.kf_max(p)
     k = gm.K_max
     assert k.shape == (n,) and np.all(k > 0)

@@ -22,7 +22,7 @@ import numpy as np
 import cfw_learn as cl
 from cfw_learn import Config, atomic_write_json, atomic_write_text, check
 
-from ._command import RunContext, command
+from ._command import RunContext, command, upsert_results_md
 
 log = logging.getLogger(__name__)
 
@@ -31,25 +31,6 @@ METHODS = {"multistart": ("multistart", "torch"), "open3d": ("open3d", "open3d")
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _upsert_results(path: str, block: str, text: str) -> Path:
-    """Replace (or append) ``block`` inside :data:`SECTION` of the markdown file ``path``."""
-    p = Path(path)
-    doc = p.read_text() if p.is_file() else "# Results\n"
-    begin, end = f"<!-- issue7:{block} begin -->", f"<!-- issue7:{block} end -->"
-    body = f"{begin}\n{text.rstrip()}\n{end}\n"
-    if SECTION not in doc:
-        doc = doc.rstrip() + f"\n\n{SECTION}\n\n"
-    if begin in doc and end in doc:
-        a, b = doc.index(begin), doc.index(end) + len(end) + 1
-        doc = doc[:a] + body + doc[b:]
-    else:
-        start = doc.index(SECTION) + len(SECTION)
-        nxt = doc.find("\n## ", start)
-        at = len(doc) if nxt < 0 else nxt + 1
-        doc = doc[:at].rstrip() + "\n\n" + body + ("\n" + doc[at:] if at < len(doc) else "")
-    return atomic_write_text(p, doc)
-
-
 def _cmdline() -> str:
     return "cfw " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and "cfw" in sys.argv[0] else ""
 
@@ -59,7 +40,7 @@ def _finish(ctx: RunContext, cfg, block: str, title: str, table: str, metrics: d
     text = f"### {title}\n\nProduced by `{cmd}` (device {ctx.device}).\n\n{table}"
     atomic_write_text(ctx.path("tables.md"), text + "\n")
     if cfg.results_md:
-        _upsert_results(cfg.results_md, block, text)
+        upsert_results_md(cfg.results_md, SECTION, f"issue7:{block}", text)
     metrics["tables_md"] = str(ctx.path("tables.md"))
     return metrics
 

@@ -1,0 +1,92 @@
+"""Image preprocessing of the thesis (§6.3.2): crop to the region of interest, brightness/contrast, resize.
+
+One implementation for training and for the runtime estimator. The region of interest is given as fractions
+of the image size, so the same parameters serve a 640×480 RealSense frame and a smaller simulated render.
+Output is ImageNet-normalized float32 CHW (what torchvision's MobileNetV2 expects).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from cfw_learn import Config
+
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PreprocessParams", "preprocess_batch", "preprocess_image"]
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+@dataclasses.dataclass
+class PreprocessParams(Config):
+    """Crop → brightness/contrast → resize → normalize.
+
+    Attributes:
+        roi: ``(x0, y0, x1, y1)`` as fractions of width/height, ``0 <= x0 < x1 <= 1``.
+        input_size: side of the square network input in pixels.
+        contrast: gain ``alpha`` of ``cv2.convertScaleAbs`` (1 = unchanged).
+        brightness: offset ``beta`` in 8-bit levels (0 = unchanged).
+    """
+
+    roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
+    input_size: int = 128
+    contrast: float = 1.0
+    brightness: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        x0, y0, x1, y1 = (float(v) for v in self.roi)
+        if not (0.0 <= x0 < x1 <= 1.0 and 0.0 <= y0 < y1 <= 1.0):
+            raise ValueError(f"roi={tuple(self.roi)!r}: expected fractions 0 <= x0 < x1 <= 1, 0 <= y0 < y1 <= 1")
+        if not (isinstance(self.input_size, int) and 32 <= self.input_size <= 1024):
+            raise ValueError(f"input_size={self.input_size!r}: expected an int in [32, 1024]")
+        if not (np.isfinite(self.contrast) and self.contrast > 0):
+            raise ValueError(f"contrast={self.contrast!r}: expected a finite value > 0")
+        if not (np.isfinite(self.brightness) and abs(self.brightness) <= 255):
+            raise ValueError(f"brightness={self.brightness!r}: expected a finite value in [-255, 255]")
+
+    def roi_pixels(self, width: int, height: int) -> tuple[int, int, int, int]:
+        """The ROI as integer pixel bounds ``(x0, y0, x1, y1)`` of a ``width × height`` image."""
+        x0, y0, x1, y1 = self.roi
+        px = (round(x0 * width), round(y0 * height), round(x1 * width), round(y1 * height))
+        return px[0], px[1], max(px[2], px[0] + 1), max(px[3], px[1] + 1)
+
+
+def _check_image(img: np.ndarray) -> None:
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        got = f"{type(img).__name__} {getattr(img, 'dtype', '')} shape {getattr(img, 'shape', '')}"
+        raise ValueError(f"image: expected a uint8 array of shape (H, W, 3) in RGB order, got {got}")
+
+
+def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray | None = None) -> np.ndarray:
+    """One RGB uint8 ``(H, W, 3)`` image → normalized float32 ``(3, S, S)`` (written into ``out`` if given)."""
+    _check_image(img)
+    h, w = img.shape[:2]
+    x0, y0, x1, y1 = params.roi_pixels(w, h)
+    crop = img[y0:y1, x0:x1]
+    if params.contrast != 1.0 or params.brightness != 0.0:
+        crop = cv2.convertScaleAbs(crop, alpha=float(params.contrast), beta=float(params.brightness))
+    s = params.input_size
+    interp = cv2.INTER_AREA if crop.shape[0] >= s and crop.shape[1] >= s else cv2.INTER_LINEAR
+    small = cv2.resize(crop, (s, s), interpolation=interp)
+    x = (small.astype(np.float32) * np.float32(1.0 / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
+    chw = x.transpose(2, 0, 1)
+    if out is None:
+        return np.ascontiguousarray(chw)
+    if out.shape != (3, s, s) or out.dtype != np.float32:
+        raise ValueError(f"out: expected float32 of shape (3, {s}, {s}), got {out.dtype} {out.shape}")
+    out[...] = chw
+    return out
+
+
+def preprocess_batch(images: np.ndarray | list[np.ndarray], params: PreprocessParams) -> np.ndarray:
+    """A batch ``(B, H, W, 3)`` (or a list of images) → float32 ``(B, 3, S, S)``."""
+    n = len(images)
+    s = params.input_size
+    out = np.empty((n, 3, s, s), dtype=np.float32)
+    for i in range(n):
+        preprocess_image(images[i], params, out[i])
+    return out

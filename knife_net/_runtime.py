@@ -1,0 +1,510 @@
+"""Runtime knife-shape estimator: RGB image(s) in, ``(Δx mm, Δz mm, Δφ deg)`` out (thesis §6.3.2).
+
+:class:`KnifeEstimator` wraps a trained :class:`~knife_net._model.KnifeNet` for inference:
+
+- preprocessing is :func:`knife_net.preprocess_image` with the checkpoint's :class:`PreprocessParams`
+  (the one implementation shared with training), written straight into a reusable host buffer;
+- the model runs in eval mode under ``torch.inference_mode`` with channels-last activations and
+  BatchNorm folded into the preceding convolution (``fuse_bn``);
+- on CUDA the host buffer is pinned, the input is copied into a static device tensor and the forward pass
+  (layout change, optional half precision, denormalization to mm/deg) is captured in one CUDA graph per
+  batch size used (captured on the first call of that size after a warm-up; eager fallback when capture
+  fails);
+- on the CPU the model is optionally traced and frozen with TorchScript (``jit``), which lets oneDNN
+  prepack the convolution weights.
+
+The estimator only needs the RGB image (no depth). It keeps per-instance buffers and is not thread-safe:
+use one estimator per thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import importlib.util
+import io
+import json
+import logging
+import os
+import warnings
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from cfw_learn import Device, atomic_write_bytes, resolve_device
+
+from ._model import LABEL_KEYS, LabelScaler, load_checkpoint
+from ._preprocess import PreprocessParams, preprocess_image
+
+__all__ = ["KnifeEstimate", "KnifeEstimator", "fold_batchnorm", "load_torchscript_meta"]
+
+log = logging.getLogger(__name__)
+
+_PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+class KnifeEstimate(NamedTuple):
+    """One estimate of the knife's tip displacement relative to the mount.
+
+    Attributes:
+        dx_mm: axial shortening ``L - x_tip`` in mm.
+        dz_mm: tip deflection toward the camera side in mm.
+        dphi_deg: tip tangent angle in degrees.
+    """
+
+    dx_mm: float
+    dz_mm: float
+    dphi_deg: float
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every ``Conv2d → BatchNorm2d`` pair inside ``nn.Sequential`` containers (in place, eval only).
+
+    The BatchNorm is replaced by ``nn.Identity`` and its affine transform moved into the convolution's
+    weight and bias (``torch.nn.utils.fusion.fuse_conv_bn_eval``). Works for torchvision's MobileNetV2
+    (``Conv2dNormActivation`` and ``InvertedResidual`` are Sequentials) and any model built the same way.
+
+    Args:
+        module: a model in eval mode.
+
+    Returns:
+        ``module`` (modified in place).
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    if module.training:
+        raise ValueError("fold_batchnorm: the module must be in eval mode (call .eval() first)")
+    for seq in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
+        names = list(seq._modules)
+        for a, b in zip(names[:-1], names[1:], strict=True):
+            conv, bn = seq._modules[a], seq._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats:
+                seq._modules[a] = fuse_conv_bn_eval(conv, bn)
+                seq._modules[b] = nn.Identity()
+    return module
+
+
+class _Denormalized(nn.Module):
+    """``model`` followed by the affine map of the label scaler: normalized labels → mm / deg."""
+
+    def __init__(
+        self, model: nn.Module, lo: torch.Tensor, span: torch.Tensor, dtype: torch.dtype, channels_last: bool = True
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.dtype = dtype
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.register_buffer("lo", lo.to(torch.float32))
+        self.register_buffer("span", span.to(torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(dtype=self.dtype, memory_format=self.memory_format)
+        y = self.model(x).to(torch.float32)
+        return y * self.span + self.lo
+
+
+class _GraphEntry(NamedTuple):
+    graph: torch.cuda.CUDAGraph | None  # None: this batch size runs eagerly (capture failed)
+    x: torch.Tensor  # static input, (b, 3, S, S) float32 NCHW on the device
+    y: torch.Tensor  # static output, (b, 3) float32 on the device
+
+
+def _scaler_affine(label_ranges: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, span)`` of the label scaler, taken from ``knife_net._model.LabelScaler`` (the one implementation)."""
+    scaler = LabelScaler(label_ranges)
+    lo = np.asarray(scaler.denormalize(np.zeros((1, 3), dtype=np.float64)), dtype=np.float64).reshape(3)
+    hi = np.asarray(scaler.denormalize(np.ones((1, 3), dtype=np.float64)), dtype=np.float64).reshape(3)
+    return lo, hi - lo
+
+
+class KnifeEstimator:
+    """Image(s) → ``(Δx mm, Δz mm, Δφ deg)`` with a trained knife model.
+
+    Build it with :meth:`from_checkpoint`. ``est(img)`` takes one RGB uint8 ``(H, W, 3)`` image and returns a
+    float64 ``(3,)`` array; a ``(B, H, W, 3)`` array or a list of images returns ``(B, 3)``.
+    :meth:`estimate` returns a :class:`KnifeEstimate`; :meth:`predict_preprocessed` /
+    :meth:`predict_tensor` skip the (CPU, OpenCV) preprocessing.
+
+    Args:
+        model: a ``KnifeNet`` (normalized image batch → normalized labels); a private copy is kept.
+        preprocess: the preprocessing the model was trained with.
+        label_ranges: ``{"dx_mm": [lo, hi], "dz_mm": [...], "dphi_deg": [...]}`` from the checkpoint.
+        device: ``"auto" | "cpu" | "cuda" | "cuda:N"`` or a resolved :class:`cfw_learn.Device`.
+        batch_size_max: largest batch run at once (bigger inputs are split; sizes the host buffer).
+        cuda_graph: capture the CUDA forward pass in a graph per batch size (CUDA only).
+        channels_last: run convolutions in channels-last memory format.
+        threads: ``torch.set_num_threads(threads)`` on the CPU (process-wide); ``None`` leaves it.
+        precision: ``"fp32"``, ``"bf16"`` or ``"fp16"`` weights and activations (outputs are float32 → float64).
+        fuse_bn: fold BatchNorm into the preceding convolution.
+        jit: trace and freeze the CPU model with TorchScript (``None``: on for the CPU, off for CUDA).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        preprocess: PreprocessParams,
+        label_ranges: dict[str, Any],
+        *,
+        device: str | Device = "auto",
+        batch_size_max: int = 4096,
+        cuda_graph: bool = True,
+        channels_last: bool = True,
+        threads: int | None = None,
+        precision: str = "fp32",
+        fuse_bn: bool = True,
+        jit: bool | None = None,
+        meta: dict[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(preprocess, PreprocessParams):
+            raise ValueError(f"preprocess: expected a PreprocessParams, got {type(preprocess).__name__}")
+        preprocess.validate()
+        if not (isinstance(batch_size_max, int) and batch_size_max >= 1):
+            raise ValueError(f"batch_size_max={batch_size_max!r}: expected an int >= 1")
+        if precision not in _PRECISIONS:
+            raise ValueError(f"precision={precision!r}: expected one of {sorted(_PRECISIONS)}")
+        if threads is not None:
+            if not (isinstance(threads, int) and threads >= 1):
+                raise ValueError(f"threads={threads!r}: expected an int >= 1 or None")
+            torch.set_num_threads(threads)
+            log.info("KnifeEstimator: torch.set_num_threads(%d)", threads)
+        self.device = resolve_device(device)
+        self.preprocess = preprocess
+        self.label_ranges = LabelScaler(label_ranges).to_dict()  # validates: ValueError naming a bad range
+        self.batch_size_max = batch_size_max
+        self.channels_last = bool(channels_last)
+        self.precision = precision
+        self.cuda_graph = bool(cuda_graph) and self.device.is_cuda
+        self.meta = dict(meta or {})
+        s = preprocess.input_size
+        self.input_shape = (3, s, s)
+
+        lo, span = _scaler_affine(label_ranges)
+        self._lo, self._span = lo, span
+        net = copy.deepcopy(model).float().eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        if fuse_bn:
+            fold_batchnorm(net)
+        dtype = _PRECISIONS[precision]
+        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+        net = net.to(device=self.device.torch, dtype=dtype, memory_format=fmt)
+        core = _Denormalized(net, torch.from_numpy(lo), torch.from_numpy(span), dtype, self.channels_last)
+        core = core.to(self.device.torch).eval()
+        self._core = core
+        self._fn: nn.Module = core
+        use_jit = (not self.device.is_cuda) if jit is None else bool(jit)
+        if use_jit:
+            self._fn = _freeze(core, torch.zeros((1, *self.input_shape), device=self.device.torch))
+
+        self._host = self._host_out = torch.empty(0)  # staging buffers (pinned on CUDA), grown on demand
+        self._host_np = self._host.numpy()
+        self._reserve(1)
+        self._graphs: dict[int, _GraphEntry] = {}
+        self._pool = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike,
+        device: str | Device = "auto",
+        batch_size_max: int = 4096,
+        cuda_graph: bool = True,
+        channels_last: bool = True,
+        threads: int | None = None,
+        **kwargs: Any,
+    ) -> KnifeEstimator:
+        """Load a ``cfw-knife-checkpoint`` written by ``knife_net.save_checkpoint``.
+
+        Args:
+            path: checkpoint file.
+            device: ``"auto" | "cpu" | "cuda" | "cuda:N"``.
+            batch_size_max: largest batch run at once.
+            cuda_graph: capture CUDA graphs per batch size (CUDA only).
+            channels_last: channels-last convolutions.
+            threads: torch CPU threads (process-wide), ``None`` leaves the current setting.
+            **kwargs: ``precision``, ``fuse_bn``, ``jit`` (see the class).
+
+        Returns:
+            The estimator.
+
+        Raises:
+            ValueError: the file is missing or is not a knife checkpoint of a supported version, or it lacks
+                the ``preprocess`` / ``label_ranges`` entries.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"checkpoint {str(path)!r} does not exist")
+        try:
+            model, ckpt = load_checkpoint(path, map_location="cpu")
+        except ValueError:
+            raise
+        except Exception as e:  # noqa: BLE001 - unreadable file (not a torch pickle, truncated): name it
+            raise ValueError(f"checkpoint {str(path)!r} is not a readable cfw-knife-checkpoint: {e}") from e
+        for key in ("preprocess", "label_ranges"):
+            if not isinstance(ckpt.get(key), dict):
+                raise ValueError(f"checkpoint {str(path)!r}: missing or malformed {key!r} entry")
+        pre = PreprocessParams.from_dict(ckpt["preprocess"], where="checkpoint.preprocess")
+        meta = {k: ckpt.get(k) for k in ("dataset_hash", "epoch", "metrics", "knife", "camera", "model")}
+        meta["path"] = str(path)
+        return cls(
+            model,
+            pre,
+            ckpt["label_ranges"],
+            device=device,
+            batch_size_max=batch_size_max,
+            cuda_graph=cuda_graph,
+            channels_last=channels_last,
+            threads=threads,
+            meta=meta,
+            **kwargs,
+        )
+
+    # ------------------------------------------------------------------ inference
+    def __call__(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """Same as :meth:`predict`."""
+        return self.predict(images)
+
+    def predict(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """RGB uint8 image(s) → float64 ``(3,)`` for one ``(H, W, 3)`` image, ``(B, 3)`` for a batch.
+
+        Columns are ``(dx_mm, dz_mm, dphi_deg)``.
+
+        Raises:
+            ValueError: an image is not a uint8 ``(H, W, 3)`` array, or the batch is empty.
+        """
+        batch, single = _as_image_batch(images)
+        out = np.empty((len(batch), 3), dtype=np.float64)
+        for i0 in range(0, len(batch), self.batch_size_max):
+            chunk = batch[i0 : i0 + self.batch_size_max]
+            b = len(chunk)
+            self._reserve(b)
+            for j, img in enumerate(chunk):
+                preprocess_image(img, self.preprocess, self._host_np[j])
+            out[i0 : i0 + b] = self._run_host(b)
+        return out[0] if single else out
+
+    def estimate(self, image: np.ndarray) -> KnifeEstimate:
+        """One RGB uint8 ``(H, W, 3)`` image → :class:`KnifeEstimate`."""
+        if not isinstance(image, np.ndarray) or image.ndim != 3:
+            raise ValueError(f"image: expected one uint8 (H, W, 3) array, got {_describe(image)}")
+        dx, dz, dphi = self.predict(image)
+        return KnifeEstimate(float(dx), float(dz), float(dphi))
+
+    def predict_preprocessed(self, x: np.ndarray) -> np.ndarray:
+        """Preprocessed float32 ``(B, 3, S, S)`` (or ``(3, S, S)``) host array → float64 ``(B, 3)`` (or ``(3,)``)."""
+        if not isinstance(x, np.ndarray) or x.dtype != np.float32:
+            raise ValueError(f"x: expected a float32 numpy array of shape (B, {', '.join(map(str, self.input_shape))})"
+                             f", got {_describe(x)}")  # fmt: skip
+        single = x.ndim == 3
+        xb = x[None] if single else x
+        self._check_input_shape(tuple(xb.shape))
+        out = np.empty((len(xb), 3), dtype=np.float64)
+        for i0 in range(0, len(xb), self.batch_size_max):
+            b = min(self.batch_size_max, len(xb) - i0)
+            self._reserve(b)
+            self._host_np[:b] = xb[i0 : i0 + b]
+            out[i0 : i0 + b] = self._run_host(b)
+        return out[0] if single else out
+
+    def predict_tensor(self, x: torch.Tensor) -> torch.Tensor:
+        """Preprocessed float32 ``(B, 3, S, S)`` tensor on the estimator's device → float32 ``(B, 3)`` there.
+
+        No host round trip: for throughput with input already on the device. The result of a CUDA graph
+        replay is a view of a static buffer that the graphs share memory with: it is valid until the next call
+        of this estimator; clone it to keep it. ``B`` must be ``<= batch_size_max``.
+        """
+        if not isinstance(x, torch.Tensor) or x.dtype != torch.float32 or x.device != self.device.torch:
+            got = f"{type(x).__name__} {getattr(x, 'dtype', '')} on {getattr(x, 'device', '')}"
+            raise ValueError(f"x: expected a float32 tensor on {self.device.torch}, got {got}")
+        self._check_input_shape(tuple(x.shape))
+        if len(x) > self.batch_size_max:
+            raise ValueError(f"x: batch {len(x)} > batch_size_max={self.batch_size_max}")
+        with torch.inference_mode():
+            if self.cuda_graph:
+                entry = self._graph(len(x))
+                if entry.graph is not None:
+                    entry.x.copy_(x)
+                    entry.graph.replay()
+                    return entry.y
+            return self._fn(x)
+
+    def _check_input_shape(self, shape: tuple[int, ...]) -> None:
+        if len(shape) != 4 or shape[1:] != self.input_shape or shape[0] < 1:
+            raise ValueError(f"x: expected shape (B >= 1, {', '.join(map(str, self.input_shape))}), got {shape}")
+
+    def _reserve(self, b: int) -> None:
+        """Make the host staging buffers hold at least ``b`` images (grown ×2, capped at ``batch_size_max``)."""
+        if len(self._host) >= b:
+            return
+        n = min(self.batch_size_max, max(b, 2 * len(self._host)))
+        pin = self.device.is_cuda
+        self._host = torch.empty((n, *self.input_shape), dtype=torch.float32, pin_memory=pin)
+        self._host_np = self._host.numpy()
+        self._host_out = torch.empty((n, 3), dtype=torch.float32, pin_memory=pin)
+
+    def _run_host(self, b: int) -> np.ndarray:
+        """Run the first ``b`` rows of the host buffer; returns float64 ``(b, 3)``."""
+        with torch.inference_mode():
+            if not self.device.is_cuda:
+                return self._fn(self._host[:b]).double().numpy()
+            if self.cuda_graph:
+                entry = self._graph(b)
+                if entry.graph is not None:
+                    entry.x.copy_(self._host[:b], non_blocking=True)
+                    entry.graph.replay()
+                    y = entry.y
+                else:
+                    y = self._fn(self._host[:b].to(self.device.torch, non_blocking=True))
+            else:
+                y = self._fn(self._host[:b].to(self.device.torch, non_blocking=True))
+            self._host_out[:b].copy_(y, non_blocking=True)
+            torch.cuda.current_stream(self.device.torch).synchronize()
+            return self._host_out[:b].numpy().astype(np.float64)
+
+    def _graph(self, b: int) -> _GraphEntry:
+        """The CUDA graph of batch size ``b`` (warm-up and capture on first use; eager entry if capture fails)."""
+        entry = self._graphs.get(b)
+        if entry is not None:
+            return entry
+        dev = self.device.torch
+        x = torch.zeros((b, *self.input_shape), dtype=torch.float32, device=dev)
+        side = torch.cuda.Stream(dev)
+        side.wait_stream(torch.cuda.current_stream(dev))
+        with torch.cuda.stream(side):
+            for _ in range(3):  # warm-up: cuDNN algorithm selection, allocator, lazy init — outside the capture
+                y = self._fn(x)
+        torch.cuda.current_stream(dev).wait_stream(side)
+        torch.cuda.synchronize(dev)
+        try:
+            if self._pool is None:
+                self._pool = torch.cuda.graph_pool_handle()
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph, pool=self._pool):
+                y = self._fn(x)
+            graph.replay()
+            torch.cuda.synchronize(dev)
+            entry = _GraphEntry(graph, x, y)
+            log.info("KnifeEstimator: captured a CUDA graph for batch size %d", b)
+        except RuntimeError as e:  # capture unsupported (driver, op): run this batch size eagerly
+            log.warning("KnifeEstimator: CUDA graph capture failed for batch size %d (%s); running eagerly", b, e)
+            torch.cuda.synchronize(dev)
+            entry = _GraphEntry(None, x, y)
+        self._graphs[b] = entry
+        return entry
+
+    # ------------------------------------------------------------------ export
+    def export_torchscript(self, path: str | os.PathLike, batch_size: int = 1) -> Path:
+        """Save a traced, frozen TorchScript module: preprocessed ``(B, 3, S, S)`` float32 → ``(B, 3)`` mm/deg.
+
+        The module runs on the CPU in this estimator's precision; denormalization is included, OpenCV
+        preprocessing is not (run :func:`knife_net.preprocess_image` with the parameters stored in the extra
+        file ``knife_meta.json``: ``preprocess``, ``label_ranges``, ``label_keys``). Written atomically.
+
+        Args:
+            path: output file (``.pt``).
+            batch_size: batch of the example input used for tracing (the module accepts any batch).
+
+        Returns:
+            The written path.
+        """
+        core = copy.deepcopy(self._core).to("cpu").eval()
+        example = torch.zeros((batch_size, *self.input_shape), dtype=torch.float32)
+        frozen = _freeze(core, example, optimize=False)
+        extra = {"knife_meta.json": json.dumps(self._meta_dict())}
+        buf = io.BytesIO()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            torch.jit.save(frozen, buf, _extra_files=extra)
+        return atomic_write_bytes(path, buf.getvalue())
+
+    def export_onnx(self, path: str | os.PathLike, opset: int = 17) -> Path:
+        """Export to ONNX (preprocessed ``(B, 3, S, S)`` float32 → ``(B, 3)`` mm/deg, dynamic batch).
+
+        Raises:
+            ImportError: the ``onnx`` package (and, for torch's dynamo exporter, ``onnxscript``) is not installed;
+                it is an optional dependency that ``cfw-learn`` does not pull in.
+        """
+        if importlib.util.find_spec("onnx") is None:
+            raise ImportError("export_onnx needs the optional package 'onnx' (pip install onnx onnxscript); "
+                              "it is not installed. export_torchscript works without it.")  # fmt: skip
+        core = copy.deepcopy(self._core).to("cpu").float().eval()
+        core.dtype = torch.float32
+        example = torch.zeros((1, *self.input_shape), dtype=torch.float32)
+        tmp = Path(path).with_suffix(".onnx.tmp")
+        kwargs: dict[str, Any] = {
+            "input_names": ["image"],
+            "output_names": ["labels"],
+            "dynamic_axes": {"image": {0: "batch"}, "labels": {0: "batch"}},
+            "opset_version": opset,
+        }
+        if importlib.util.find_spec("onnxscript") is None:
+            kwargs["dynamo"] = False
+        torch.onnx.export(core, (example,), str(tmp), **kwargs)
+        try:
+            return atomic_write_bytes(path, tmp.read_bytes())
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def _meta_dict(self) -> dict[str, Any]:
+        return {
+            "format": "cfw-knife-torchscript",
+            "version": 1,
+            "label_keys": list(LABEL_KEYS),
+            "label_ranges": self.label_ranges,
+            "preprocess": self.preprocess.to_dict(),
+            "precision": self.precision,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"KnifeEstimator(device={self.device}, input_size={self.preprocess.input_size}, precision={self.precision}"
+            f", cuda_graph={self.cuda_graph}, channels_last={self.channels_last}, graphs={sorted(self._graphs)})"
+        )
+
+
+def _freeze(module: nn.Module, example: torch.Tensor, optimize: bool = True) -> torch.jit.ScriptModule:
+    """Trace + freeze (+ ``optimize_for_inference`` on the CPU); TorchScript deprecation warnings silenced."""
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore", FutureWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        traced = torch.jit.trace(module, example, check_trace=False)
+        frozen = torch.jit.freeze(traced.eval())
+        if optimize and example.device.type == "cpu":
+            with contextlib.suppress(RuntimeError):  # needs oneDNN; keep the frozen module otherwise
+                frozen = torch.jit.optimize_for_inference(frozen)
+    return frozen
+
+
+def _describe(x: Any) -> str:
+    if isinstance(x, np.ndarray | torch.Tensor):
+        return f"{type(x).__name__} dtype={x.dtype} shape={tuple(x.shape)}"
+    return type(x).__name__
+
+
+def _as_image_batch(images: Any) -> tuple[list[np.ndarray] | np.ndarray, bool]:
+    """Validate image input → (sequence of (H, W, 3) uint8 images, was it a single image)."""
+    if isinstance(images, np.ndarray):
+        if images.dtype != np.uint8 or images.ndim not in (3, 4) or images.shape[-1] != 3 or 0 in images.shape:
+            raise ValueError(f"images: expected RGB uint8 of shape (H, W, 3) or (B, H, W, 3), got {_describe(images)}")
+        return (images[None], True) if images.ndim == 3 else (images, False)
+    if isinstance(images, list | tuple):
+        if not images:
+            raise ValueError("images: empty list; expected at least one RGB uint8 (H, W, 3) image")
+        for i, img in enumerate(images):
+            if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3):
+                raise ValueError(f"images[{i}]: expected an RGB uint8 (H, W, 3) array, got {_describe(img)}")
+        return list(images), False
+    raise ValueError(f"images: expected a numpy uint8 array or a list of them, got {_describe(images)}")
+
+
+def load_torchscript_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``knife_meta.json`` stored with :meth:`KnifeEstimator.export_torchscript` (preprocess, label ranges)."""
+    extra = {"knife_meta.json": ""}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    return json.loads(extra["knife_meta.json"])

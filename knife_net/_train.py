@@ -1,0 +1,575 @@
+"""Training and evaluation of :class:`KnifeNet` (MSE on ``[0, 1]``-normalized labels, AdamW, warmup + cosine).
+
+The whole preprocessed dataset is loaded once as uint8 ``(N, S, S, 3)`` onto the training device (≈ 49 kB an
+image at S = 128: 50 000 images ≈ 2.5 GB) and batched there by random permutation — no DataLoader workers,
+no host↔device copies per step. On CUDA the step runs in bf16 autocast with channels_last tensors.
+
+``evaluate`` returns the JSON metrics of ``cfw knife eval``::
+
+    mae_dx_mm, mae_dz_mm, mae_dphi_deg      mean absolute error (mm, mm, deg)
+    p95_dx_mm, p95_dz_mm, p95_dphi_deg      95th percentile of the absolute error
+    r2                                       {"dx_mm", "dz_mm", "dphi_deg", "mean"}: coefficient of determination
+    pct_range                                {"dx_mm", "dz_mm", "dphi_deg"}: MAE as % of the label range
+    n                                        number of frames
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import logging
+import math
+import os
+import random
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from cfw_learn import Config, atomic_write_bytes, atomic_write_json, check, check_positive, resolve_device
+
+from ._dataset import KnifeDataset, dataset_hash, normalize_uint8
+from ._model import LABEL_KEYS, KnifeNet, LabelScaler, ModelConfig, build_model, save_checkpoint
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "TrainConfig",
+    "evaluate",
+    "metrics_from_predictions",
+    "plot_loss_curve",
+    "plot_mae_vs_samples",
+    "plot_pred_vs_true",
+    "predict",
+    "recalibrate_bn",
+    "seed_everything",
+    "pretrain",
+    "train",
+    "transfer",
+]
+
+
+@dataclasses.dataclass
+class TrainConfig(Config):
+    """One training run.
+
+    Attributes:
+        epochs: passes over the training set.
+        batch_size: images per step.
+        lr: peak AdamW learning rate (after warmup).
+        weight_decay: AdamW weight decay (not applied to biases and BatchNorm).
+        optimizer: ``"adamw"`` (the only one).
+        warmup_epochs: linear warmup length in epochs (fractions allowed), then cosine decay.
+        min_lr_ratio: final learning rate as a fraction of ``lr``.
+        seed: seeds torch, NumPy and Python (initialization, subsampling, batch order).
+        device: ``auto | cpu | cuda | cuda:N`` (see ``cfw_learn.resolve_device``).
+        amp: bf16 autocast on CUDA (ignored on the CPU).
+        channels_last: channels_last memory format on CUDA.
+        num_workers: threads that decode and preprocess the PNGs when the set is loaded.
+        model: architecture and trainable set (``model.trainable``: last5 | head | all | N).
+        weights: ``none`` | ``imagenet`` | path to a state dict or a knife checkpoint (transfer).
+        transfer_head: with a knife checkpoint in ``weights``, also start the head from it.
+        eval_every: evaluate on the validation set every this many epochs (and after the last).
+        max_train_samples: use a seeded random subset of this many training frames (0 = all).
+        aug_brightness: max ± brightness shift on device, in units of the [0, 1] pixel range (0 = off).
+        aug_contrast: max ± relative contrast change on device (0 = off).
+        aug_noise: std of additive Gaussian pixel noise on device, [0, 1] units (0 = off).
+        grad_clip: max gradient norm (0 = off).
+        eval_batch_size: images per evaluation batch.
+        recalibrate_bn: before each evaluation, re-estimate the running statistics of the *trainable* BatchNorm
+            layers as the exact average over this many training batches (0 = off; frozen BatchNorm is never
+            touched). Helps short runs, where momentum-averaged statistics lag the weights.
+    """
+
+    epochs: int = 30
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    optimizer: str = "adamw"
+    warmup_epochs: float = 1.0
+    min_lr_ratio: float = 0.01
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = True
+    channels_last: bool = True
+    num_workers: int = 8
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    weights: str = "none"
+    transfer_head: bool = True
+    eval_every: int = 1
+    max_train_samples: int = 0
+    aug_brightness: float = 0.0
+    aug_contrast: float = 0.0
+    aug_noise: float = 0.0
+    grad_clip: float = 0.0
+    eval_batch_size: int = 1024
+    recalibrate_bn: int = 0
+
+    def validate(self) -> None:
+        super().validate()
+        check(
+            isinstance(self.recalibrate_bn, int) and self.recalibrate_bn >= 0,
+            "recalibrate_bn",
+            self.recalibrate_bn,
+            "an int >= 0 (batches; 0 = off)",
+        )
+        for name in ("epochs", "batch_size", "eval_every", "num_workers", "eval_batch_size"):
+            v = getattr(self, name)
+            check(isinstance(v, int) and v >= 1, name, v, "an int >= 1")
+        check_positive("lr", self.lr)
+        for name in ("weight_decay", "warmup_epochs", "aug_brightness", "aug_contrast", "aug_noise", "grad_clip"):
+            v = getattr(self, name)
+            check(math.isfinite(v) and v >= 0, name, v, "a finite number >= 0")
+        check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", self.min_lr_ratio, "a number in [0, 1]")
+        check(self.optimizer == "adamw", "optimizer", self.optimizer, "'adamw'")
+        check(
+            isinstance(self.max_train_samples, int) and self.max_train_samples >= 0,
+            "max_train_samples",
+            self.max_train_samples,
+            "an int >= 0 (0 = all)",
+        )
+        check(bool(self.weights), "weights", self.weights, "'none', 'imagenet' or a path")
+
+
+# ----------------------------------------------------------------------------------------------- metrics
+
+
+def metrics_from_predictions(
+    pred: np.ndarray, true: np.ndarray, label_ranges: Mapping[str, Sequence[float]]
+) -> dict[str, Any]:
+    """The ``cfw knife eval`` metrics (module docstring) of physical predictions vs truth, both ``(N, 3)``."""
+    pred = np.asarray(pred, dtype=np.float64)
+    true = np.asarray(true, dtype=np.float64)
+    if pred.shape != true.shape or pred.ndim != 2 or pred.shape[1] != 3 or len(pred) == 0:
+        raise ValueError(f"pred/true: expected equal shapes (N >= 1, 3), got {pred.shape} and {true.shape}")
+    err = np.abs(pred - true)
+    mae = err.mean(axis=0)
+    p95 = np.percentile(err, 95, axis=0)
+    ss_res = ((pred - true) ** 2).sum(axis=0)
+    ss_tot = ((true - true.mean(axis=0)) ** 2).sum(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.nan)
+    span = LabelScaler(label_ranges).span
+    short = ("dx_mm", "dz_mm", "dphi_deg")
+    out: dict[str, Any] = {}
+    for j, k in enumerate(short):
+        out[f"mae_{k}"] = float(mae[j])
+    for j, k in enumerate(short):
+        out[f"p95_{k}"] = float(p95[j])
+    out["r2"] = {k: float(r2[j]) for j, k in enumerate(LABEL_KEYS)}
+    out["r2"]["mean"] = float(np.nanmean(r2)) if np.isfinite(r2).any() else float("nan")
+    out["pct_range"] = {k: float(100.0 * mae[j] / span[j]) for j, k in enumerate(LABEL_KEYS)}
+    out["n"] = int(len(pred))
+    return out
+
+
+@torch.no_grad()
+def _predict_tensor(
+    model: nn.Module, x_u8: torch.Tensor, batch_size: int, amp: bool, channels_last: bool
+) -> torch.Tensor:
+    """Normalized predictions ``(N, 3)`` float32 for uint8 ``(N, S, S, 3)`` images on the model's device."""
+    was_training = model.training
+    model.eval()
+    dev = x_u8.device
+    outs = []
+    for i in range(0, len(x_u8), batch_size):
+        xb = normalize_uint8(x_u8[i : i + batch_size])
+        xb = xb.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp and dev.type == "cuda"):
+            outs.append(model(xb).float())
+    model.train(was_training)
+    return torch.cat(outs) if outs else torch.empty((0, 3), device=dev)
+
+
+def predict(
+    model: KnifeNet,
+    ds: KnifeDataset,
+    device: str | None = "auto",
+    batch_size: int = 1024,
+    amp: bool = False,
+    num_workers: int | None = None,
+) -> np.ndarray:
+    """Physical predictions ``(N, 3)`` (mm, mm, deg) of ``model`` on every frame of ``ds``.
+
+    Uses the model's own preprocessing and label ranges when it carries them (a loaded checkpoint).
+    """
+    dev = resolve_device(device).torch
+    if model.preprocess:
+        ds = ds.with_preprocess(model.preprocess)
+    scaler = LabelScaler(model.label_ranges or ds.label_ranges)
+    x = torch.from_numpy(ds.load_uint8(num_workers)).to(dev)
+    model = model.to(dev)
+    y = _predict_tensor(model, x, batch_size, amp, dev.type == "cuda")
+    return scaler.denormalize(y.double().cpu().numpy())
+
+
+def evaluate(
+    model: KnifeNet,
+    ds: KnifeDataset,
+    device: str | None = "auto",
+    batch_size: int = 1024,
+    amp: bool = False,
+    num_workers: int | None = None,
+) -> dict[str, Any]:
+    """Metrics of ``model`` on ``ds`` (keys in the module docstring); ``pct_range`` uses the model's ranges."""
+    pred = predict(model, ds, device, batch_size, amp, num_workers)
+    return metrics_from_predictions(pred, ds.labels, model.label_ranges or ds.label_ranges)
+
+
+# ----------------------------------------------------------------------------------------------- plots
+
+
+def _save_fig(fig, path: str | os.PathLike) -> Path:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_pred_vs_true(pred: np.ndarray, true: np.ndarray, path: str | os.PathLike, title: str = "") -> Path:
+    """Scatter of predicted vs true Δx, Δz, Δφ with the identity line and the MAE in each panel (PNG)."""
+    plt = _plt()
+    pred, true = np.asarray(pred, dtype=float), np.asarray(true, dtype=float)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    names = ("Δx [mm]", "Δz [mm]", "Δφ [deg]")
+    for j, ax in enumerate(axes):
+        t, p = true[:, j], pred[:, j]
+        lo, hi = float(min(t.min(), p.min())), float(max(t.max(), p.max()))
+        ax.scatter(t, p, s=3, alpha=0.4, linewidths=0)
+        ax.plot([lo, hi], [lo, hi], "k--", lw=1)
+        ax.set_xlabel(f"true {names[j]}")
+        ax.set_ylabel(f"predicted {names[j]}")
+        ax.set_title(f"MAE {np.abs(p - t).mean():.3g}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _save_fig(fig, path)
+
+
+def plot_mae_vs_samples(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Path:
+    """MAE vs number of target training samples, one line per ``method`` (e.g. transfer / scratch) (PNG).
+
+    Args:
+        rows: dicts with ``n_samples``, ``method`` and the ``mae_dx_mm``/``mae_dz_mm``/``mae_dphi_deg`` keys.
+        path: output PNG.
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    keys = ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")
+    labels = ("MAE Δx [mm]", "MAE Δz [mm]", "MAE Δφ [deg]")
+    methods = sorted({str(r["method"]) for r in rows})
+    for ax, k, lab in zip(axes, keys, labels, strict=True):
+        for m in methods:
+            pts = sorted((int(r["n_samples"]), float(r[k])) for r in rows if str(r["method"]) == m)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=m)
+        ax.set_xscale("log")
+        ax.set_xlabel("target training samples")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    return _save_fig(fig, path)
+
+
+def plot_loss_curve(history: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Path:
+    """Train (and validation) MSE per epoch, log scale (PNG)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_loss"] for h in history], "o-", label="train MSE")
+    val = [(h["epoch"], h["val_loss"]) for h in history if h.get("val_loss") is not None]
+    if val:
+        ax.plot([v[0] for v in val], [v[1] for v in val], "s-", label="val MSE")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (normalized labels)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    return _save_fig(fig, path)
+
+
+# ----------------------------------------------------------------------------------------------- training
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (CPU and CUDA)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - legacy global state some libraries still read
+    torch.manual_seed(seed)
+
+
+def _lr_lambda(total_steps: int, warmup_steps: int, min_ratio: float):
+    def f(step: int) -> float:
+        if warmup_steps > 0 and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        t = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
+
+    return f
+
+
+def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    decay, no_decay = [], []
+    for p in model.parameters():
+        if p.requires_grad:
+            (decay if p.ndim > 1 else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def _augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    """Photometric jitter on a normalized batch (in [0, 1] pixel units via the ImageNet std)."""
+    if cfg.aug_brightness == 0 and cfg.aug_contrast == 0 and cfg.aug_noise == 0:
+        return x
+    from ._preprocess import IMAGENET_MEAN, IMAGENET_STD
+
+    b = x.shape[0]
+    mean = torch.as_tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
+    std = torch.as_tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
+    u = x * std + mean  # back to [0, 1]
+    rnd = lambda *s: torch.rand(*s, device=x.device, generator=gen) * 2 - 1  # noqa: E731
+    if cfg.aug_contrast > 0:
+        u = (u - 0.5) * (1 + cfg.aug_contrast * rnd(b, 1, 1, 1)) + 0.5
+    if cfg.aug_brightness > 0:
+        u = u + cfg.aug_brightness * rnd(b, 1, 1, 1)
+    if cfg.aug_noise > 0:
+        u = u + cfg.aug_noise * torch.randn(u.shape, device=x.device, generator=gen)
+    return (u.clamp(0, 1) - mean) / std
+
+
+@torch.no_grad()
+def recalibrate_bn(model: KnifeNet, x_u8: torch.Tensor, batches: int, batch_size: int, gen: torch.Generator) -> None:
+    """Reset the trainable BatchNorm layers' running stats and re-estimate them over random training batches."""
+    frozen = {id(m) for m in model._frozen_bn}
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
+    if not bns or batches <= 0:
+        return
+    was_training = model.training
+    model.eval()
+    momenta = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average = exact mean over the batches
+        m.train()
+    fmt = next(model.parameters()).is_contiguous(memory_format=torch.channels_last)
+    for _ in range(batches):
+        idx = torch.randint(0, len(x_u8), (min(batch_size, len(x_u8)),), device=x_u8.device, generator=gen)
+        xb = normalize_uint8(x_u8[idx])
+        model(xb.contiguous(memory_format=torch.channels_last) if fmt else xb.contiguous())
+    for m, mom in zip(bns, momenta, strict=True):
+        m.momentum = mom
+    model.train(was_training)
+
+
+def _subsample(ds: KnifeDataset, n: int, seed: int) -> KnifeDataset:
+    if n <= 0 or n >= len(ds):
+        return ds
+    idx = np.sort(np.random.default_rng(seed).choice(len(ds), size=n, replace=False))
+    return ds.subset(idx)
+
+
+def train(
+    cfg: TrainConfig,
+    train_ds: KnifeDataset,
+    val_ds: KnifeDataset | None,
+    out_dir: str | os.PathLike,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train a :class:`KnifeNet`; write ``config.yaml``, ``metrics.json``, ``best.pt``, ``last.pt``, ``loss.png``.
+
+    Args:
+        cfg: the run's config (validated here).
+        train_ds: training frames (its ``preprocess`` and ``label_ranges`` go into the checkpoint).
+        val_ds: validation frames (re-preprocessed like ``train_ds`` if they differ), or None (best = last).
+        out_dir: output folder (created).
+        progress: tqdm bars.
+
+    Returns:
+        ``{"best_epoch", "val" (best metrics), "last_val", "history", "best_checkpoint", "last_checkpoint",
+        "train_samples", "seconds", "train_images_per_s", "out_dir", "parameters"}``.
+    """
+    from tqdm.auto import tqdm
+
+    cfg.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.yaml")
+    seed_everything(cfg.seed)
+    dev = resolve_device(cfg.device).torch
+    cuda = dev.type == "cuda"
+    amp, cl = cfg.amp and cuda, cfg.channels_last and cuda
+    fmt = torch.channels_last if cl else torch.contiguous_format
+
+    train_ds = _subsample(train_ds, cfg.max_train_samples, cfg.seed)
+    if len(train_ds) < 2:
+        raise ValueError(f"train_ds has {len(train_ds)} frame(s); training needs at least 2")
+    pp = train_ds.preprocess
+    scaler = LabelScaler(train_ds.label_ranges)
+    t_load = time.perf_counter()
+    x_tr = torch.from_numpy(train_ds.load_uint8(cfg.num_workers, progress)).to(dev)
+    y_tr = torch.from_numpy(scaler.normalize(train_ds.labels).astype(np.float32)).to(dev)
+    x_va = y_va = None
+    if val_ds is not None and len(val_ds) > 0:
+        if val_ds.preprocess != pp:
+            val_ds = val_ds.with_preprocess(pp)
+        x_va = torch.from_numpy(val_ds.load_uint8(cfg.num_workers, progress)).to(dev)
+        y_va = torch.from_numpy(scaler.normalize(val_ds.labels).astype(np.float32)).to(dev)
+    log.info(
+        "loaded %d train / %d val images (%.2f GB uint8 on %s) in %.1f s",
+        len(x_tr),
+        0 if x_va is None else len(x_va),
+        (x_tr.numel() + (0 if x_va is None else x_va.numel())) / 1e9,
+        dev,
+        time.perf_counter() - t_load,
+    )
+
+    model = build_model(cfg.model, cfg.weights, include_head=cfg.transfer_head).to(dev)
+    if str(cfg.weights) == "none" and cfg.model.trainable != "all":
+        log.warning(
+            "weights='none' with trainable=%r: the frozen backbone keeps its random init (its BatchNorm statistics "
+            "are the init's, features nearly vanish); from scratch, train with model.trainable=all",
+            cfg.model.trainable,
+        )
+    model = model.to(memory_format=fmt)
+    model.label_ranges, model.preprocess = scaler.to_dict(), pp.to_dict()
+    counts = model.parameter_counts()
+    log.info(
+        "model: %d parameters, %d trainable (trainable=%r)", counts["total"], counts["trainable"], cfg.model.trainable
+    )
+    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, fused=cuda or None)
+    n = len(x_tr)
+    bs = min(cfg.batch_size, n)
+    steps_per_epoch = n // bs  # drop the last partial batch (BatchNorm dislikes tiny batches)
+    total = steps_per_epoch * cfg.epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, _lr_lambda(total, round(cfg.warmup_epochs * steps_per_epoch), cfg.min_lr_ratio)
+    )
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
+    ckpt_meta = {
+        "preprocess": pp,
+        "label_ranges": scaler.to_dict(),
+        "train_config": cfg,
+        "dataset_hash": dataset_hash(train_ds.root),
+        "knife": train_ds.meta.get("knife"),
+        "camera": train_ds.meta.get("camera"),
+    }
+    history: list[dict[str, Any]] = []
+    best: dict[str, Any] | None = None
+    best_score, best_epoch = math.inf, 0
+    last_val: dict[str, Any] | None = None
+    t0 = time.perf_counter()
+    t_train = 0.0
+    bar = tqdm(range(1, cfg.epochs + 1), desc="train", disable=not progress)
+    for epoch in bar:
+        model.train()
+        te = time.perf_counter()
+        perm = torch.randperm(n, device=dev, generator=gen)
+        loss_sum = torch.zeros((), device=dev)
+        for s in range(steps_per_epoch):
+            idx = perm[s * bs : (s + 1) * bs]
+            xb = _augment(normalize_uint8(x_tr[idx]), cfg, gen).contiguous(memory_format=fmt)
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+                pred = model(xb)
+            loss = nn.functional.mse_loss(pred.float(), y_tr[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            loss_sum += loss.detach()
+        train_loss = float(loss_sum) / max(1, steps_per_epoch)
+        if cuda:
+            torch.cuda.synchronize(dev)
+        t_train += time.perf_counter() - te
+        row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "lr": sched.get_last_lr()[0]}
+        if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+            recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen)
+            yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl)
+            row["val_loss"] = float(nn.functional.mse_loss(yp, y_va))
+            last_val = metrics_from_predictions(
+                scaler.denormalize(yp.double().cpu().numpy()), val_ds.labels, scaler.to_dict()
+            )
+            row["val"] = last_val
+            score = float(np.mean(list(last_val["pct_range"].values())))
+            if score < best_score:
+                best_score, best_epoch, best = score, epoch, last_val
+                save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=last_val, **ckpt_meta)
+            bar.set_postfix(loss=f"{train_loss:.2e}", val_pct=f"{score:.2f}")
+        else:
+            bar.set_postfix(loss=f"{train_loss:.2e}")
+        row["seconds"] = time.perf_counter() - t0
+        history.append(row)
+        log.info("epoch %d: %s", epoch, {k: v for k, v in row.items() if k != "val"})
+    if x_va is None:
+        recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen)
+    save_checkpoint(out / "last.pt", model, epoch=cfg.epochs, metrics=last_val or {}, **ckpt_meta)
+    if best is None:  # no validation set: the last epoch is the best
+        best_epoch = cfg.epochs
+        save_checkpoint(out / "best.pt", model, epoch=cfg.epochs, metrics={}, **ckpt_meta)
+    seconds = time.perf_counter() - t0
+    result = {
+        "best_epoch": best_epoch,
+        "val": best,
+        "last_val": last_val,
+        "history": history,
+        "best_checkpoint": str(out / "best.pt"),
+        "last_checkpoint": str(out / "last.pt"),
+        "train_samples": n,
+        "val_samples": 0 if x_va is None else len(x_va),
+        "seconds": seconds,
+        "train_images_per_s": steps_per_epoch * bs * cfg.epochs / max(t_train, 1e-9),
+        "parameters": counts,
+        "device": str(dev),
+        "dataset_hash": ckpt_meta["dataset_hash"],
+        "out_dir": str(out),
+    }
+    atomic_write_json(out / "metrics.json", result)
+    plot_loss_curve(history, out / "loss.png")
+    return result
+
+
+def pretrain(
+    cfg: TrainConfig,
+    train_ds: KnifeDataset,
+    val_ds: KnifeDataset | None,
+    out_dir: str | os.PathLike,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train every layer on a broad source set (``cfg.model.trainable`` forced to ``"all"``)."""
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, trainable="all"))
+    return train(cfg, train_ds, val_ds, out_dir, progress)
+
+
+def transfer(
+    cfg: TrainConfig,
+    pretrained: str | os.PathLike,
+    train_ds: KnifeDataset,
+    val_ds: KnifeDataset | None,
+    out_dir: str | os.PathLike,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fine-tune a pretrained knife checkpoint on a target set with the frozen recipe (``cfg.model.trainable``).
+
+    The architecture (width, head) comes from the checkpoint; ``cfg.model.trainable`` and ``cfg.model.dropout``
+    from ``cfg``.
+    """
+    ckpt = torch.load(Path(pretrained), map_location="cpu", weights_only=True)
+    arch = ModelConfig.from_dict(ckpt["model"])
+    model_cfg = dataclasses.replace(arch, trainable=cfg.model.trainable, dropout=cfg.model.dropout)
+    cfg = dataclasses.replace(cfg, model=model_cfg, weights=str(pretrained))
+    return train(cfg, train_ds, val_ds, out_dir, progress)

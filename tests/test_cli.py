@@ -44,7 +44,11 @@ def test_demo_json_writes_outputs(tmp_path):
     # compliance step: force control against 1e3/1e4/1e5 N/m springs, 20 N target (bars: issue 3 tests)
     assert [w["env_stiffness"] for w in m["compliance"]["worlds"]] == [1e3, 1e4, 1e5]
     assert m["compliance"]["worlds"][1]["final_force_error"] < 0.5 and m["compliance"]["faults"] == 0
-    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf", "contact_force.png"):
+    # knife step: simulated dataset → short training → evaluation on held-out states (loss must drop)
+    first, last = m["knife"]["train_loss_first_last"]
+    assert last < first and m["knife"]["test"]["n"] > 0
+    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf", "contact_force.png",
+                 "knife_pred_vs_true.png", "knife_dataset/meta.json", "knife_train/last.pt"):  # fmt: skip
         assert (out / name).is_file(), name
     assert yaml.safe_load((out / "config.yaml").read_text())["batch"] == 256
     from cfw_learn import viz
@@ -62,7 +66,9 @@ def test_default_out_and_human_output(tmp_path):
 
 
 def test_config_file_and_rerun_flag(tmp_path):
-    (tmp_path / "c.yaml").write_text("batch: 8\ntrajectory_steps: 3\nmujoco_checks: 2\ncontact_seconds: 0\n")
+    (tmp_path / "c.yaml").write_text(
+        "batch: 8\ntrajectory_steps: 3\nmujoco_checks: 2\ncontact_seconds: 0\nknife: false\n"
+    )
     rrd = tmp_path / "x.rrd"
     r = cfw(
         "demo",

@@ -35,6 +35,7 @@ class DemoConfig(Config):
         target_force: Desired contact force of the compliance step (N).
         safety: Run the quick safety step (Table 5.2 at two speeds, own rerun recording).
         tuning: Run the quick impedance-tuning step (small ``cfw tune impedance`` sweep, stability-map PNG).
+        knife: Run the quick knife step (tiny simulated dataset, short training, evaluation, predicted-vs-true PNG).
     """
 
     batch: int = 4096
@@ -47,6 +48,7 @@ class DemoConfig(Config):
     target_force: float = 20.0
     safety: bool = True
     tuning: bool = True
+    knife: bool = True
 
     def validate(self) -> None:
         """Check ranges."""
@@ -146,6 +148,13 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         log.info("tuning step: a small impedance sweep over environment stiffnesses (analytic plant)")
         tuning = envs.demo_step(ctx.device, ctx.out)
 
+    knife = None
+    if cfg.knife:
+        import knife_net
+
+        log.info("knife step: tiny simulated knife dataset, a short training run, evaluation")
+        knife = knife_net.demo_step(ctx.device, ctx.out)
+
     return {
         "tool": cfg.tool,
         "batch": cfg.batch,
@@ -167,6 +176,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         "compliance": contact,
         "safety": safety,
         "tuning": tuning,
+        "knife": knife,
     }
 
 

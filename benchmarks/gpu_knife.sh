@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Issue-5 GPU run (datasets, pretraining, transfer, the MAE-vs-samples study, evaluation, benchmark) on the device
+# machine after the wheels are installed (../shared/GPU.md):
+#   export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_knife.sh [steps...]
+# Steps (default all, in order): data pretrain train eval study bench. Datasets and study checkpoints stay in
+# $KNIFE_DATA (default /tmp/knife, too big to bring back); JSON, PNG, markdown and the final checkpoint go to $OUT.
+set -u
+OUT=${OUT:-runs/gpu_knife}
+D=${KNIFE_DATA:-/tmp/knife}
+mkdir -p "$OUT" "$D"
+export PYTHONUNBUFFERED=1
+steps=${*:-data pretrain train eval study bench}
+cfw() { python3 -m train.cli "$@"; }
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
+for s in $steps; do
+  echo "=== $s $(date +%T)"
+  case $s in
+    data)
+      cfw knife make-dataset --device cuda --out "$D/target" --set n_states=8000 --set frames_per_state=4 \
+        --set 'fractions=[0.75,0.05,0.2]' --set seed=1 --json > "$OUT/ds_target.json" 2> "$OUT/ds_target.log"
+      cfw knife make-dataset --device cuda --out "$D/ood" --set profile=ood --set split=ood --set n_states=1500 \
+        --set seed=2 --json > "$OUT/ds_ood.json" 2> "$OUT/ds_ood.log"
+      cfw knife make-dataset --device cuda --out "$D/source" --set source_knives=64 --set n_states=600 \
+        --set frames_per_state=2 --set 'fractions=[0.95,0.05,0.0]' --set seed=3 --json > "$OUT/ds_source.json" 2> "$OUT/ds_source.log"
+      tail -2 "$OUT"/ds_*.log ;;
+    pretrain)
+      cfw knife pretrain --device cuda --data "$D/source" --out "$D/pretrain" --set train.epochs=12 \
+        --json > "$OUT/pretrain.json" 2> "$OUT/pretrain.log"; tail -3 "$OUT/pretrain.log"
+      cp "$D/pretrain/loss.png" "$OUT/pretrain_loss.png" 2>/dev/null ;;
+    train)
+      cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train" \
+        --set train.epochs=25 --json > "$OUT/train.json" 2> "$OUT/train.log"; tail -3 "$OUT/train.log"
+      cp "$D/train/best.pt" "$OUT/knife_target_best.pt"; cp "$D/train/loss.png" "$OUT/train_loss.png" 2>/dev/null ;;
+    eval)
+      cfw knife eval --device cuda --checkpoint "$D/train/best.pt" --data "$D/target" --ood "$D/ood" --out "$OUT/eval" \
+        --json > "$OUT/eval.json" 2> "$OUT/eval.log"; tail -3 "$OUT/eval.log" ;;
+    study)
+      cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --samples 100 300 1000 3000 \
+        --out "$D/study" --json > "$OUT/study.json" 2> "$OUT/study.log"; tail -3 "$OUT/study.log"
+      mkdir -p "$OUT/study"; cp "$D"/study/*.json "$D"/study/*.md "$D"/study/*.png "$OUT/study/" 2>/dev/null ;;
+    bench)
+      cfw knife bench --device cuda --checkpoint "$D/train/best.pt" --set cpu=false --out "$OUT/bench" \
+        --json > "$OUT/bench.json" 2> "$OUT/bench.log"; tail -3 "$OUT/bench.log" ;;
+  esac
+done
+ls -la "$OUT"

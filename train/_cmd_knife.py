@@ -200,6 +200,7 @@ class KnifeTrainConfig(Config):
         samples: the MAE-vs-target-samples study: for each n, a transfer run and a from-scratch run on n
             training frames (empty = one run on all frames).
         study_steps: optimizer steps per study run (epochs follow from n and the batch size).
+        input_size: network input side in pixels (0 = the dataset's ``preprocess.input_size``).
         train: the training config (knife_net.TrainConfig).
         quick: tiny smoke profile (2 epochs, 64 px input).
     """
@@ -208,6 +209,7 @@ class KnifeTrainConfig(Config):
     pretrained: str = ""
     samples: tuple[int, ...] = ()
     study_steps: int = 600
+    input_size: int = 0
     train: Any = None
     quick: bool = False
 
@@ -221,6 +223,7 @@ class KnifeTrainConfig(Config):
         check(self.pretrained == "" or Path(self.pretrained).is_file(), "pretrained", self.pretrained, "a checkpoint")
         check(all(int(n) >= 1 for n in self.samples), "samples", self.samples, "ints >= 1")
         check(self.study_steps >= 1, "study_steps", self.study_steps, "an int >= 1")
+        check(self.input_size == 0 or 32 <= self.input_size <= 1024, "input_size", self.input_size, "0 or 32..1024")
 
 
 def _train_args(p) -> None:
@@ -240,9 +243,10 @@ def _train_cfg(cfg: KnifeTrainConfig, ctx: RunContext):
 def _load(cfg: KnifeTrainConfig, split: str):
     kn = _knife()
     pre = None
-    if cfg.quick:
+    size = 64 if cfg.quick else cfg.input_size
+    if size:
         meta = json.loads(Path(cfg.data, "meta.json").read_text())
-        pre = kn.PreprocessParams.from_dict({**meta.get("preprocess", {}), "input_size": 64})
+        pre = kn.PreprocessParams.from_dict({**meta.get("preprocess", {}), "input_size": size})
     return kn.load_dataset(cfg.data, split=split, preprocess=pre)
 
 

@@ -41,7 +41,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from cfw_learn import Config, resolve_device
+from cfw_learn import Config, resolve_device, warp_module
 
 log = logging.getLogger(__name__)
 
@@ -422,6 +422,7 @@ class KnifeSim:
         device: str | None = None,
         seed: int = 0,
     ) -> None:
+        self._wp = warp_module()  # quiet init first: importing mujoco_warp would init Warp with its stdout banner
         import mujoco_warp as mjw
 
         self.knife = knife or KnifeParams()
@@ -431,7 +432,6 @@ class KnifeSim:
         self.nworld = nworld
         self.device = resolve_device(device)
         self.rng = np.random.default_rng(seed)
-        self._wp = __import__("warp")
         self._mjw = mjw
         self.mjm = mujoco.MjModel.from_xml_string(build_mjcf(self.knife, self.camera))
         mjd = mujoco.MjData(self.mjm)

@@ -114,3 +114,15 @@ def test_study_runs_both_arms(runs, tmp_path):
 def test_bad_input_exits_2(tmp_path, capsys):
     assert main(["knife", "train", "--data", str(tmp_path / "missing"), "--device", "cpu"]) == 2
     assert "data" in capsys.readouterr().err
+
+
+def test_make_dataset_json_stdout_stays_clean_with_worker_processes(tmp_path):
+    """Spawned simulator workers must not print Warp's init banner into ``--json`` stdout."""
+    import subprocess
+    import sys
+
+    cfw = Path(sys.executable).with_name("cfw")
+    r = subprocess.run([str(cfw), "knife", "make-dataset", "--quick", "--json", "--device", "cpu", "--set", "workers=2",
+                        "--out", str(tmp_path / "ds")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["images"] == 16

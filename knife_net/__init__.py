@@ -14,4 +14,5 @@ from ._model import *  # noqa: F403
 from ._preprocess import *  # noqa: F403
 from ._runtime import *  # noqa: F403
 from ._sim import *  # noqa: F403
+from ._simgen import *  # noqa: F403
 from ._train import *  # noqa: F403

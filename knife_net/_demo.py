@@ -12,12 +12,14 @@ import torch
 from cfw_learn import Device, atomic_write_json, resolve_device
 
 from ._dataset import DatasetWriter, assign_splits, load_dataset
-from ._model import ModelConfig, load_checkpoint
-from ._preprocess import PreprocessParams
-from ._sim import CameraParams, KnifeParams, generate, recommended_roi
+from ._model import LABEL_KEYS, ModelConfig, load_checkpoint
+from ._sim import CameraParams, KnifeParams
+from ._simgen import generate, sim_dataset_meta
 from ._train import TrainConfig, metrics_from_predictions, plot_pred_vs_true, predict, train
 
 __all__ = ["demo_step"]
+
+PHI_MAX_DEG = 50.0  # tip angle the demo loads aim at (generate's default)
 
 log = logging.getLogger(__name__)
 
@@ -48,23 +50,19 @@ def demo_step(
     root = out / "knife_dataset"
     ids = np.arange(n_states)
     splits = assign_splits(ids, {"train": 0.75, "val": 0.0, "test": 0.25}, seed)
-    L = knife.length_mm
-    meta = {
-        "camera": camera,
-        "knife": knife,
-        "label_ranges": {"dx_mm": [-1.0, 0.3 * L], "dz_mm": [-1.0, 0.65 * L], "dphi_deg": [-1.0, 55.0]},
-        "source": "sim",
-        "preprocess": {"roi": list(recommended_roi(camera, knife)), "input_size": 64},
-        "generator": {"n_states": n_states, "frames_per_state": frames_per_state, "seed": seed, "demo": True},
-    }
+    generator = {"n_states": n_states, "frames_per_state": frames_per_state, "seed": seed, "demo": True}
+    meta = sim_dataset_meta(knife, camera, PHI_MAX_DEG, 64, generator)
+    gen = generate(knife, camera, n_states, frames_per_state, seed=seed, device=str(dev), batch_worlds=48,
+                   phi_max_deg=PHI_MAX_DEG)  # fmt: skip
     with DatasetWriter(root, meta, workers=2) as w:
-        for b in generate(knife, camera, n_states, frames_per_state, seed=seed, device=str(dev), batch_worlds=48):
+        for b in gen:
             for i in range(len(b["labels"])):
                 sid = int(b["state_ids"][i])
                 w.add(b["rgb"][i], b["depth"][i], b["labels"][i], state_id=sid, split=splits[sid])
     t_data = time.perf_counter() - t0
-    pre = PreprocessParams.from_dict({**meta["preprocess"]})
-    tr, te = load_dataset(root, "train", pre), load_dataset(root, "test", pre)
+    ds = load_dataset(root)  # meta.json's preprocessing (64 px input)
+    split = np.asarray(ds.splits)
+    tr, te = ds.subset(np.flatnonzero(split == "train")), ds.subset(np.flatnonzero(split == "test"))
     tc = TrainConfig(
         epochs=epochs,
         batch_size=32,
@@ -90,7 +88,7 @@ def demo_step(
     summary = {
         "device": str(dev),
         "images": int(len(tr) + len(te)),
-        "label_max": dict(zip(("dx_mm", "dz_mm", "dphi_deg"), np.max(tr.labels, 0).round(2).tolist(), strict=True)),
+        "label_max": dict(zip(LABEL_KEYS, np.max(tr.labels, 0).round(2).tolist(), strict=True)),
         "train_loss_first_last": [hist[0].get("train_loss"), hist[-1].get("train_loss")] if hist else None,
         "test": {k: m[k] for k in ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg", "n")},
         "pred_vs_true": str(png),

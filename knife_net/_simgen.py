@@ -22,11 +22,35 @@ import numpy as np
 
 from cfw_learn import resolve_device
 
-from ._sim import CameraParams, KnifeParams, KnifeSim, randomization_profile, sample_loads
+from ._sim import CameraParams, KnifeParams, KnifeSim, randomization_profile, recommended_roi, sample_loads
 
 log = logging.getLogger(__name__)
 
-__all__ = ["generate", "sim_throughput"]
+__all__ = ["generate", "sim_dataset_meta", "sim_label_ranges", "sim_throughput"]
+
+
+def sim_label_ranges(knife: KnifeParams, phi_max_deg: float) -> dict[str, list[float]]:
+    """Declared label ranges (normalization and loader bounds) of a simulated set whose loads aim at ``phi_max_deg``."""
+    L = float(knife.length_mm)
+    return {
+        "dx_mm": [-1.0, round(0.3 * L, 1)],
+        "dz_mm": [-1.0, round(0.65 * L, 1)],
+        "dphi_deg": [-1.0, phi_max_deg + 10],
+    }
+
+
+def sim_dataset_meta(
+    knife: KnifeParams, camera: CameraParams, phi_max_deg: float, input_size: int, generator: dict[str, Any]
+) -> dict[str, Any]:
+    """``DatasetWriter`` meta of a simulated set: camera, knife, label ranges, preprocessing ROI, generator config."""
+    return {
+        "camera": camera,
+        "knife": knife,
+        "label_ranges": sim_label_ranges(knife, phi_max_deg),
+        "source": "sim",
+        "preprocess": {"roi": list(recommended_roi(camera, knife)), "input_size": input_size},
+        "generator": generator,
+    }
 
 
 def generate(

@@ -103,16 +103,6 @@ class MakeDatasetConfig(Config):
         check(0 < self.phi_max_deg <= 80, "phi_max_deg", self.phi_max_deg, "a number in (0, 80]")
 
 
-def _ranges(knife, phi_max_deg: float) -> dict[str, list[float]]:
-    """Declared label ranges (normalization and loader bounds) for loads aiming at ``phi_max_deg``."""
-    L = float(knife.length_mm)
-    return {
-        "dx_mm": [-1.0, round(0.3 * L, 1)],
-        "dz_mm": [-1.0, round(0.65 * L, 1)],
-        "dphi_deg": [-1.0, phi_max_deg + 10],
-    }
-
-
 def _dataset_args(p) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
 
@@ -140,14 +130,8 @@ def make_dataset(cfg: MakeDatasetConfig, ctx: RunContext) -> dict:
         if cfg.split == "auto"
         else {int(s): cfg.split for s in state_ids}
     )
-    meta = {
-        "camera": cfg.camera,
-        "knife": nominal,
-        "label_ranges": _ranges(nominal, cfg.phi_max_deg),
-        "source": "sim",
-        "preprocess": {"roi": list(kn.recommended_roi(cfg.camera, cfg.knife)), "input_size": 128},
-        "generator": {**cfg.to_dict(), "label_scale": "nominal 100 mm knife" if cfg.source_knives else "mm"},
-    }
+    generator = {**cfg.to_dict(), "label_scale": "nominal 100 mm knife" if cfg.source_knives else "mm"}
+    meta = kn.sim_dataset_meta(nominal, cfg.camera, cfg.phi_max_deg, 128, generator)
     total = n_states * fps * len(knives)
     t0 = time.perf_counter()
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
@@ -240,14 +224,23 @@ def _train_cfg(cfg: KnifeTrainConfig, ctx: RunContext):
     return t
 
 
-def _load(cfg: KnifeTrainConfig, split: str):
+def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
+    """The dataset's ``splits``, validated and read once (labels, PNG headers) and then divided by split."""
     kn = _knife()
     pre = None
     size = 64 if cfg.quick else cfg.input_size
     if size:
-        meta = json.loads(Path(cfg.data, "meta.json").read_text())
-        pre = kn.PreprocessParams.from_dict({**meta.get("preprocess", {}), "input_size": size})
-    return kn.load_dataset(cfg.data, split=split, preprocess=pre)
+        pre = kn.PreprocessParams.from_dict({**kn.read_meta(cfg.data).get("preprocess", {}), "input_size": size})
+    ds = kn.load_dataset(cfg.data, preprocess=pre)
+    names = np.asarray(ds.splits)
+    out = []
+    for split in splits:
+        idx = np.flatnonzero(names == split)
+        if not len(idx):
+            raise kn.DatasetError(f"dataset {cfg.data!r}: split [{split!r}] has no rows "
+                                  f"(splits present: {sorted(set(ds.splits))})")  # fmt: skip
+        out.append(ds.subset(idx))
+    return tuple(out)
 
 
 @command("knife pretrain", "train every layer on a broad synthetic source set", KnifeTrainConfig,
@@ -255,7 +248,8 @@ def _load(cfg: KnifeTrainConfig, split: str):
 def pretrain(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     """Pretrain; writes best.pt/last.pt, config, metrics, loss curve."""
     kn = _knife()
-    res = kn.pretrain(_train_cfg(cfg, ctx), _load(cfg, "train"), _load(cfg, "val"), ctx.out, progress=not ctx.json)
+    tr, va = _load(cfg, "train", "val")
+    res = kn.pretrain(_train_cfg(cfg, ctx), tr, va, ctx.out, progress=not ctx.json)
     return {"checkpoint": str(ctx.out / "best.pt"), **_scalars(res)}
 
 
@@ -289,15 +283,15 @@ def train_cmd(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
 
     kn = _knife()
     tcfg = _train_cfg(cfg, ctx)
-    tr, va = _load(cfg, "train"), _load(cfg, "val")
     if not cfg.samples:
+        tr, va = _load(cfg, "train", "val")
         if cfg.pretrained:
             res = kn.transfer(tcfg, cfg.pretrained, tr, va, ctx.out, progress=not ctx.json)
         else:
             res = kn.train(tcfg, tr, va, ctx.out, progress=not ctx.json)
         return {"checkpoint": str(ctx.out / "best.pt"), **_scalars(res)}
     check(bool(cfg.pretrained), "pretrained", cfg.pretrained, "a pretrained checkpoint for the study's transfer arm")
-    te = _load(cfg, "test")
+    tr, va, te = _load(cfg, "train", "val", "test")
     rows = []
     arms = [(n, a) for n in cfg.samples for a in ("transfer", "scratch")]
     for n, arm in tqdm(arms, desc="study", disable=ctx.json):
@@ -372,7 +366,7 @@ def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
     if cfg.ood:
         sets.append(("ood", cfg.ood, None))
     for name, root, split in sets:
-        ds = kn.load_dataset(root, split=split, preprocess=model.preprocess)
+        ds = kn.load_dataset(root, split=split)
         pred = kn.predict(model, ds, str(ctx.device), batch_size=cfg.batch_size)
         m = kn.metrics_from_predictions(pred, ds.labels, model.label_ranges)
         kn.plot_pred_vs_true(pred, ds.labels, ctx.path(f"pred_vs_true{'_' + name if name else ''}.png"),

@@ -14,7 +14,7 @@ Rows, all in one process, side by side with their baselines:
 - ``cuda`` (when a GPU is present): batch 1 median, CUDA graph vs eager, input from the host (H2D + D2H + sync
   included) and already on the device (goal ≤ 1 ms); throughput at batch 256/1024/4096 with the preprocessed
   input already on the device, fp32 / bf16 / fp16, graph and eager (goal ≥ 20 000 images/s).
-- ``sim`` (``--sim``): ``knife_net.sim_throughput(...)`` when the simulator provides it.
+- ``sim`` (``--sim``): ``knife_net.sim_throughput(...)``: simulator + renderer images/s.
 
 Without ``--checkpoint`` the model is the default ``ModelConfig`` with random weights (convolutions re-initialized
 fan-in so activations have a trained-like scale instead of vanishing); timing does not depend on the values.
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import os
 import platform
@@ -186,18 +185,11 @@ def bench_cuda(model, pre, ranges, args, frame: np.ndarray, dev) -> list[dict[st
 
 
 def bench_sim(args) -> dict[str, Any]:
-    fn = getattr(knife_net, "sim_throughput", None)
-    if fn is None:
-        return {"skipped": "knife_net.sim_throughput is not available"}
     dev = resolve_device(args.device)
     # On CUDA the OpenCV augmentation (a CPU post-process, ~0.3 ms/image, reported in the stages) would cap the
     # rate at the host; the simulator + renderer figure is physics + render + device→host copy.
-    offered = {"device": args.device, "quick": args.quick, "workers": 1 if dev.is_cuda else (os.cpu_count() or 1),
-               "augment": not dev.is_cuda}  # fmt: skip
-    params = inspect.signature(fn).parameters
-    kwargs = {k: v for k, v in offered.items() if k in params}
-    res = fn(**kwargs)
-    return res if isinstance(res, dict) else {"result": res}
+    return knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda,
+                                    workers=1 if dev.is_cuda else (os.cpu_count() or 1))  # fmt: skip
 
 
 def _print_row(row: dict[str, Any]) -> None:
@@ -237,7 +229,7 @@ def summarize(rows: list[dict[str, Any]], sim: dict[str, Any] | None = None) -> 
         if "images_per_s" in r and "ok" in r:
             out.append({"row": f"CUDA batch {r['batch']}, {r['variant']} (input on device)",
                         "value": f"{r['images_per_s']:.0f} images/s", "goal": r["goal"], "ok": r["ok"]})  # fmt: skip
-    if sim and "skipped" not in sim:
+    if sim:
         res = f"{sim['width']}×{sim['height']}, {'with' if sim.get('augment') else 'without'} augmentation"
         out.append({"row": f"simulator + renderer, end to end ({sim['workers']} process(es), {res})",
                     "value": f"{sim['images_per_s']:.0f} images/s", "goal": "CPU ≥ 300, GPU ≥ 20 000",
@@ -270,7 +262,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16", "fp16"])
     ap.add_argument("--min-s", type=float, default=1.0, help="minimum seconds per throughput row")
     ap.add_argument("--skip-cpu", action="store_true", help="only the CUDA rows (and preprocessing)")
-    ap.add_argument("--sim", action="store_true", help="also run knife_net.sim_throughput when it exists")
+    ap.add_argument("--sim", action="store_true", help="also run knife_net.sim_throughput")
     ap.add_argument("--quick", action="store_true", help="smoke run: 30 calls, small batches")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_knife.json"))
     args = ap.parse_args(argv)

@@ -18,6 +18,18 @@ def device(request):
     return resolve_device(request.param)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch intra-op thread for a module: on a loaded 2-core CI runner two OpenMP threads stall each other
+    (training and latency tests ran ~50–100× slower). Use with ``pytestmark = pytest.mark.usefixtures(...)``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def kr10():
     """The KR10 R1100 sixx without a tool."""

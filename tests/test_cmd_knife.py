@@ -16,12 +16,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 KEYS = ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg", "p95_dx_mm", "p95_dz_mm", "p95_dphi_deg", "r2", "pct_range")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # two threads on a busy 2-core runner stall each other (see test_knife_train.py)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _run(*argv: str) -> dict:

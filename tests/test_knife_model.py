@@ -25,13 +25,7 @@ SMALL = ModelConfig(width_mult=0.35, head=(64, 32, 16))
 RANGES = {"dx_mm": [0.0, 20.0], "dz_mm": [0.0, 30.0], "dphi_deg": [0.0, 45.0]}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on a loaded 2-core CI box OpenMP's spin-waiting makes 2 threads ~50x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture

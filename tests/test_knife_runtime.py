@@ -47,13 +47,7 @@ def _randomize(model: torch.nn.Module, seed: int = 0) -> None:
                 m.bias.copy_(0.4 * torch.rand(n, generator=g) - 0.2)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """One torch thread: on a shared 2-core CI runner two OpenMP threads can stall each other (100x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ PARAM_NAMES = ("stiffness", "damping_ratio", "mass", "kp", "kd")
 """The impedance parameters of the normal (force-controlled) axis, in action order (all on a log10 scale)."""
 
 PLANTS = ("analytic", "mujoco")
-ACTION_MODES = ("fixed", "variable")
+ACTION_MODES = ("fixed", "variable", "residual")
 PROFILES = ("step", "ramp", "sine", "random")
 AUTORESET = ("same_step", "next_step")
 
@@ -263,7 +263,12 @@ class ContactEnvConfig(Config):
 
     Attributes:
         plant: ``"analytic"`` (1-DOF §3.3 model along the normal) or ``"mujoco"`` (6-DOF KR10, MuJoCo Warp).
-        action_mode: ``"fixed"`` (the first action of an episode sets its parameters) or ``"variable"``.
+        action_mode: ``"fixed"`` (the first action of an episode sets its parameters), ``"variable"`` (every
+            action sets them) or ``"residual"`` (every cycle: the ``schedule`` parameters at the world's
+            ``K_e`` plus ``residual_scale`` × the action, in action units, clipped to ``[-1, 1]``).
+        schedule: Gain schedule of the ``residual`` mode: rows ``(log10 K_e, *log10 parameters)`` (the five of
+            :data:`PARAM_NAMES`, within ``bounds``); a world uses the row nearest its ``log10 K_e``.
+        residual_scale: Action units of the parameter change per unit of a ``residual`` action (> 0).
         profile: Force reference: ``"step"``, ``"ramp"``, ``"sine"`` or ``"random"`` (one of the three per
             episode).
         target_force: ``[lo, hi]`` of the target force (N), uniform per episode.
@@ -307,6 +312,8 @@ class ContactEnvConfig(Config):
     mapping: str = "fd"
     integrator: str = "semi_implicit_euler"
     observe_stiffness: bool = True
+    schedule: tuple[tuple[float, ...], ...] = ()
+    residual_scale: float = 0.25
     invalid_action: str = "raise"
     autoreset_mode: str = "same_step"
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -352,6 +359,16 @@ class ContactEnvConfig(Config):
             self.integrator,
             "'semi_implicit_euler' or 'rk4'",
         )
+        _pos("residual_scale", self.residual_scale)
+        rows_ok = all(len(r) == 1 + len(PARAM_NAMES) and _fin(*r) for r in self.schedule)
+        check(rows_ok, "schedule", self.schedule, f"rows (log10 K_e, {', '.join(PARAM_NAMES)}) of finite numbers")
+        for r in self.schedule:
+            for j, n in enumerate(PARAM_NAMES):
+                lo, hi = getattr(self.bounds, n)
+                ok = lo - 1e-9 <= r[1 + j] <= hi + 1e-9
+                check(ok, f"schedule ({n})", r[1 + j], f"within bounds.{n} [{lo}, {hi}]")
+        check(self.action_mode != "residual" or len(self.schedule) > 0, "schedule", self.schedule,
+              "at least one row with action_mode='residual'")  # fmt: skip
         check(self.invalid_action in ("raise", "clip"), "invalid_action", self.invalid_action, "'raise' or 'clip'")
         check(self.autoreset_mode in AUTORESET, "autoreset_mode", self.autoreset_mode, f"one of {AUTORESET}")
         dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep

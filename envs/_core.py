@@ -125,6 +125,9 @@ class ContactBatch:
         self._noise_idx = torch.arange(self.n_sub * self.C, device=dev).reshape(1, self.n_sub, self.C)
         self.env_stiffness, self.F_target, self.profile = z(), z(), zi()
         self.log_params = torch.zeros(B, self.space.dim, **tk)
+        sched = torch.tensor(cfg.schedule, **tk).reshape(-1, 1 + self.space.dim)
+        self._sched_logk, self._sched_action = sched[:, 0], self.space.to_action(sched[:, 1:])
+        self.base_action = torch.zeros(B, self.space.dim, **tk)  # residual mode: the schedule at K_e
         self.latched = zb()
         self.F_meas = torch.zeros(B, self.C, **tk)
         self.F_true, self.F_prev, self.v_n, self.path_err = z(), z(), z(), z()
@@ -193,6 +196,9 @@ class ContactBatch:
             self.env_stiffness.copy_(torch.where(mask, self.pinned_stiffness, self.env_stiffness))
             ids = torch.nonzero(mask)[:, 0]
             self.plant.configure(self.env_stiffness[ids], ids)
+        if cfg.action_mode == "residual":
+            near = (torch.log10(self.env_stiffness)[:, None] - self._sched_logk).abs().argmin(-1)
+            self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
         flo, fhi = cfg.target_force
         F_t = flo + (fhi - flo) * _rng.uniform_k(self.key, _C_FT)
         self.F_target.copy_(torch.where(mask, F_t, self.F_target))
@@ -258,8 +264,13 @@ class ContactBatch:
         Args:
             action: ``(B, 5)`` in ``[-1, 1]`` (clipped); see ``invalid_action`` for NaN/inf.
         """
-        a = self._action(action)
-        return self._advance(self.space.to_log(a))
+        return self._advance(self._to_log(self._action(action)))
+
+    def _to_log(self, a: torch.Tensor) -> torch.Tensor:
+        """``log10`` parameters of clipped actions ``(B, 5)`` (the residual mode adds them to the schedule)."""
+        if self.cfg.action_mode == "residual":
+            a = (self.base_action + self.cfg.residual_scale * a).clamp(-1.0, 1.0)
+        return self.space.to_log(a)
 
     def _advance(self, logp: torch.Tensor):
         cfg, s = self.cfg, self.state
@@ -269,7 +280,7 @@ class ContactBatch:
             logp = torch.where(self.latched[:, None], self.log_params, logp)
         self.log_params.copy_(logp)
         # Fixed parameters are written once per episode (the first step after a reset); variable every step.
-        if self._capturing or cfg.action_mode == "variable" or self._gains_dirty or not bool(self.latched.all()):
+        if self._capturing or cfg.action_mode != "fixed" or self._gains_dirty or not bool(self.latched.all()):
             apply_gains(self.ctrl, self.space.physical(logp), cfg.lateral)
             self._gains_dirty = False
         self.latched.fill_(True)
@@ -383,7 +394,7 @@ class ContactBatch:
 
         def body():
             a = torch.nan_to_num(self._g_action, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
-            out = self._advance(self.space.to_log(a))
+            out = self._advance(self._to_log(a))
             for n, buf in persist.items():  # the controller rebinds its state tensors: copy back in place
                 new = getattr(self.state, n)
                 if new is not buf:

@@ -15,7 +15,14 @@ from ._config import ContactEnvConfig
 from ._core import ContactBatch
 from ._tuning import TuneConfig, cost, evaluate_params
 
-__all__ = ["best_fixed_for", "compare_with_fixed", "evaluate_policy", "fixed_params_for", "step_eval_config"]
+__all__ = [
+    "best_fixed_for",
+    "compare_with_fixed",
+    "evaluate_policy",
+    "fixed_params_for",
+    "gain_schedule",
+    "step_eval_config",
+]
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +72,20 @@ def best_fixed_for(
     m = evaluate_params(dataclasses.replace(cfg, action_mode="fixed"), flat, np.repeat(K, C * seeds), device, seed)
     c = cost(m, tc).reshape(len(K), C, seeds).mean(-1)
     return lp[np.arange(len(K)), c.argmin(1)]
+
+
+def gain_schedule(
+    cfg: ContactEnvConfig, tune_rows: list[dict], points: int, seeds: int, device, seed: int
+) -> tuple[tuple[float, ...], ...]:
+    """The ``residual`` mode's schedule: :func:`best_fixed_for` at ``points`` log-spaced stiffnesses of the env range.
+
+    Returns:
+        Rows ``(log10 K_e, *log10 parameters)`` for :attr:`ContactEnvConfig.schedule`.
+    """
+    lo, hi = np.log10(cfg.environment.stiffness)
+    logk = np.linspace(lo, hi, max(1, points))
+    P = best_fixed_for(step_eval_config(cfg), tune_rows, 10.0**logk, seeds, device, seed)
+    return tuple(tuple(float(v) for v in (k, *p)) for k, p in zip(logk, P, strict=True))
 
 
 def evaluate_policy(
@@ -121,7 +142,8 @@ def compare_with_fixed(
     Returns:
         JSON-ready dict: per stiffness the mean return, mean tuning cost, worst-case spec metrics of both, and
         ``policy_minus_fixed_return``; overall ``policy_matches_fixed`` (mean return at least that of fixed,
-        within 1 % of its magnitude).
+        within 1 % of its magnitude). In the ``residual`` action mode also ``schedule`` rows and
+        ``mean_return_schedule``: the gain schedule alone (zero residual) on the same episodes.
     """
     cfg = step_eval_config(env_cfg)
     tc = TuneConfig()
@@ -131,11 +153,14 @@ def compare_with_fixed(
     fix = evaluate_params(
         dataclasses.replace(cfg, action_mode="fixed"), lp, np.repeat(stiffness, seeds), device, seed, record=True
     )
+    runs = {"policy": pol, "fixed": fix}
+    if cfg.action_mode == "residual":  # the schedule alone (zero residual), same seeds
+        runs["schedule"] = evaluate_policy(cfg, lambda o: np.zeros((len(o), 5)), stiffness, seeds, device, seed)
     rows = []
     for i, k in enumerate(stiffness):
         sl = slice(i * seeds, (i + 1) * seeds)
         row = {"env_stiffness": float(k)}
-        for name, m in (("policy", pol), ("fixed", fix)):
+        for name, m in runs.items():
             row[name] = {
                 "return": float(np.mean(m["return"][sl])),
                 "cost": float(np.mean(cost({kk: v[sl] for kk, v in m.items()}, tc))),
@@ -149,10 +174,14 @@ def compare_with_fixed(
         rows.append(row)
     pr = float(np.mean([r["policy"]["return"] for r in rows]))
     fr = float(np.mean([r["fixed"]["return"] for r in rows]))
+    extra = {}
+    if "schedule" in runs:
+        extra["mean_return_schedule"] = float(np.mean([r["schedule"]["return"] for r in rows]))
     return {
         "per_stiffness": rows,
         "mean_return_policy": pr,
         "mean_return_fixed": fr,
+        **extra,
         "policy_matches_fixed": bool(pr >= fr - 0.01 * abs(fr)),
         "shortfall_fraction": float(max(0.0, (fr - pr) / abs(fr))) if fr != 0 else 0.0,
         "fixed_params": chosen.tolist(),

@@ -148,6 +148,56 @@ def test_bad_config_names_the_field(override, field):
         ContactImpedanceEnv(**override)
 
 
+_SCHEDULE = ((3.0, 2.5, -0.3, 0.7, -0.5, -2.5), (5.0, 3.5, -0.2, 0.7, -1.0, -2.5), (7.0, 4.5, 0.0, 0.7, -2.0, -3.0))
+
+
+def test_residual_mode_zero_action_is_the_nearest_schedule_row():
+    """Zero residual == variable mode with the schedule row nearest each world's log10 K_e (same episodes)."""
+    B, K = 4, torch.tensor([1.5e3, 2.0e5, 4.0e5, 6.0e6], dtype=torch.float64)
+    res = envs.ContactBatch(_short(action_mode="residual", schedule=_SCHEDULE), B)
+    var = envs.ContactBatch(_short(action_mode="variable"), B)
+    rows = torch.tensor(_SCHEDULE, dtype=torch.float64)
+    near = (torch.log10(K)[:, None] - rows[:, 0]).abs().argmin(-1)  # brute force: 3, 5, 5, 7
+    assert near.tolist() == [0, 1, 1, 2]
+    a_var = var.space.to_action(rows[near, 1:])
+    for b in (res, var):
+        b.pin(env_stiffness=K)
+        b.reset()
+    for _ in range(20):
+        o1, r1, *_ = res.step(torch.zeros(B, 5))
+        o2, r2, *_ = var.step(a_var)
+        torch.testing.assert_close(r1, r2, rtol=0, atol=1e-12)
+    torch.testing.assert_close(res.log_params, rows[near, 1:], rtol=0, atol=1e-12)
+    torch.testing.assert_close(o1, o2, rtol=0, atol=1e-6)
+
+
+def test_residual_mode_scales_and_clips_the_action():
+    cfg = _short(action_mode="residual", schedule=_SCHEDULE, residual_scale=2.0)
+    b = envs.ContactBatch(cfg, 2)
+    b.pin(env_stiffness=torch.tensor([1e3, 1e7], dtype=torch.float64))
+    b.reset()
+    a = torch.tensor([[0.2] * 5, [1.0] * 5], dtype=torch.float64)
+    b.step(a)
+    base = b.space.to_action(torch.tensor(_SCHEDULE, dtype=torch.float64)[[0, 2], 1:])
+    expect = b.space.to_log((base + 2.0 * a).clamp(-1, 1))
+    assert bool((base[1] + 2.0 * a[1] > 1).any()), "the second world must exercise the clip"
+    torch.testing.assert_close(b.log_params, expect, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ({"action_mode": "residual"}, "schedule"),
+        ({"action_mode": "residual", "schedule": ((3.0, 2.5, -0.3, 0.7),)}, "schedule"),
+        ({"action_mode": "residual", "schedule": ((3.0, 99.0, -0.3, 0.7, -0.5, -2.5),)}, r"schedule \(stiffness\)"),
+        ({"action_mode": "residual", "schedule": _SCHEDULE, "residual_scale": 0.0}, "residual_scale"),
+    ],
+)
+def test_bad_residual_config_names_the_field(override, match):
+    with pytest.raises(ValueError, match=match):
+        ContactImpedanceEnv(**override)
+
+
 def test_bad_sensor_rate_names_the_field():
     cfg = ContactEnvConfig()
     cfg.sensor.rate = 300.0  # not an integer number of samples per 4 ms cycle

@@ -111,6 +111,8 @@ def test_train_ppo_quick_with_evaluation(tmp_path, tune_run):
     ev = json.loads((ctx.out / "evaluation.json").read_text())
     assert [r["env_stiffness"] for r in ev["per_stiffness"]] == [2e3, 2e6]
     assert isinstance(ev["policy_matches_fixed"], bool)
+    sched = json.loads((ctx.out / "schedule.json").read_text())["schedule"]  # residual policy (the default)
+    assert len(sched) == 5 and all(len(r) == 6 for r in sched) and "mean_return_schedule" in ev
     assert (ctx.out / "evaluation.md").read_text().startswith("| K_e")
     # --model: evaluate the saved policy without training
     cfg2 = dataclasses.replace(cfg, model=str(ctx.out / "ppo_policy.zip"))

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cfw_learn import Config, atomic_write_json, atomic_write_text, check
-from envs import ContactEnvConfig, SB3VecEnv
+from envs import PARAM_NAMES, ContactEnvConfig, SB3VecEnv
 
 from ._command import RunContext, command
 
@@ -44,6 +44,12 @@ class TrainPPOConfig(Config):
         net: Hidden layer sizes of policy and value networks.
         log_std_init: Initial log standard deviation of the Gaussian policy (−2: σ ≈ 0.14 in action units,
             so the impedance does not jump across its whole range every 4 ms at the start).
+        residual: Residual policy (``action_mode="residual"``): the action adjusts, per cycle, the gain schedule
+            built from the tuned sets (:func:`envs._policy_eval.gain_schedule`); a zero action is the schedule.
+            Off: the action sets the parameters directly (``env.action_mode``).
+        residual_scale: Action units of parameter change per unit of residual action.
+        schedule_points: Log-spaced stiffnesses of the schedule over ``env.environment.stiffness``.
+        schedule_seeds: Selection episodes per schedule point and candidate set.
         seed: Seed of env and PPO.
         policy_device: Torch device of the policy (``cpu`` is fastest for small MLPs).
         evaluate: Compare with the best fixed parameters on ``heldout_stiffness`` after training.
@@ -64,6 +70,10 @@ class TrainPPOConfig(Config):
     gamma: float = 0.99
     net: tuple[int, ...] = (64, 64)
     log_std_init: float = -2.0
+    residual: bool = True
+    residual_scale: float = 0.25
+    schedule_points: int = 17
+    schedule_seeds: int = 2
     seed: int = 0
     policy_device: str = "cpu"
     evaluate: bool = False
@@ -78,7 +88,8 @@ class TrainPPOConfig(Config):
         if not self.quick:
             return self
         quick = {"num_envs": 16, "total_timesteps": 4096, "n_steps": 64, "batch_size": 256, "n_epochs": 2,
-                 "heldout_stiffness": (2e3, 2e6), "eval_seeds": 1}  # fmt: skip
+                 "heldout_stiffness": (2e3, 2e6), "eval_seeds": 1, "schedule_points": 5,
+                 "schedule_seeds": 1}  # fmt: skip
         default = TrainPPOConfig()
         return dataclasses.replace(
             self, quick=False, **{k: v for k, v in quick.items() if getattr(self, k) == getattr(default, k)}
@@ -87,9 +98,11 @@ class TrainPPOConfig(Config):
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
         super().validate()
-        for k in ("num_envs", "total_timesteps", "n_steps", "batch_size", "n_epochs", "eval_seeds"):
+        for k in ("num_envs", "total_timesteps", "n_steps", "batch_size", "n_epochs", "eval_seeds", "schedule_points",
+                  "schedule_seeds"):  # fmt: skip
             v = getattr(self, k)
             check(isinstance(v, int) and v >= 1, k, v, "an integer >= 1")
+        check(self.residual_scale > 0, "residual_scale", self.residual_scale, "> 0")
         check(self.learning_rate > 0, "learning_rate", self.learning_rate, "> 0")
         check(0 < self.gamma <= 1, "gamma", self.gamma, "in (0, 1]")
         check(len(self.net) >= 1 and all(n >= 1 for n in self.net), "net", self.net, "hidden sizes >= 1")
@@ -145,6 +158,9 @@ def _table(ev: dict) -> str:
     )
     lines += ["", f"Mean return: PPO {ev['mean_return_policy']:.1f}, fixed {ev['mean_return_fixed']:.1f} — the "
               f"policy {verdict} the best fixed parameters."]  # fmt: skip
+    if "mean_return_schedule" in ev:
+        sched = ev["mean_return_schedule"]
+        lines.append(f"The gain schedule alone (zero residual, same episodes): mean return {sched:.1f}.")
     return "\n".join(lines) + "\n"
 
 
@@ -156,11 +172,13 @@ def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
 
     cfg = cfg.resolved()
     out: dict = {}
+    rows = _tune_rows(cfg, ctx) if cfg.evaluate or cfg.model or cfg.residual else []
+    env = _policy_env(cfg, rows, ctx)
     if cfg.model:
         model = PPO.load(cfg.model, device=cfg.policy_device)
         out["model"] = cfg.model
     else:
-        venv = SB3VecEnv(cfg.num_envs, cfg.env, ctx.device, seed=cfg.seed)
+        venv = SB3VecEnv(cfg.num_envs, env, ctx.device, seed=cfg.seed)
         model = PPO(
             "MlpPolicy",
             venv,
@@ -197,23 +215,42 @@ def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
     if cfg.evaluate or cfg.model:
         from envs._policy_eval import compare_with_fixed
 
-        rows = _tune_rows(cfg, ctx)
-
         def act(obs: np.ndarray) -> np.ndarray:
             return model.predict(obs, deterministic=True)[0]
 
-        ev = compare_with_fixed(
-            cfg.env, act, rows, np.asarray(cfg.heldout_stiffness, float), cfg.eval_seeds, ctx.device
-        )
+        ev = compare_with_fixed(env, act, rows, np.asarray(cfg.heldout_stiffness, float), cfg.eval_seeds, ctx.device)
         table = _table(ev)
         from envs._plots import plot_policy_vs_fixed
 
-        plot_policy_vs_fixed(ev, cfg.env.cycle, ctx.path("evaluation.png"))
+        plot_policy_vs_fixed(ev, env.cycle, ctx.path("evaluation.png"))
         atomic_write_text(ctx.path("evaluation.md"), table)
         atomic_write_json(ctx.path("evaluation.json"), ev)
         log.info("evaluation:\n%s", table)
         out["evaluation"] = {k: v for k, v in ev.items() if not k.startswith("force")}
     return out
+
+
+def _policy_env(cfg: TrainPPOConfig, rows: list[dict], ctx: RunContext) -> ContactEnvConfig:
+    """The env the policy acts in: ``cfg.env``, or with ``residual`` its residual mode around the gain schedule.
+
+    A new schedule is written to ``schedule.json`` beside the policy; ``--model`` reads the one beside its file.
+    """
+    if not cfg.residual:
+        return cfg.env
+    if cfg.model:
+        path = Path(cfg.model).with_name("schedule.json")
+        if not path.is_file():
+            raise ValueError(f"model {cfg.model!r} is a residual policy: expected its schedule.json at {path}")
+        schedule = tuple(tuple(r) for r in json.loads(path.read_text())["schedule"])
+    else:
+        from envs._policy_eval import gain_schedule
+
+        schedule = gain_schedule(cfg.env, rows, cfg.schedule_points, cfg.schedule_seeds, ctx.device, cfg.seed + 999)
+        atomic_write_json(ctx.path("schedule.json"), {"columns": ["log10_env_stiffness", *PARAM_NAMES],
+                                                      "schedule": [list(r) for r in schedule]})  # fmt: skip
+    env = dataclasses.replace(cfg.env, action_mode="residual", schedule=schedule, residual_scale=cfg.residual_scale)
+    env.validate()
+    return env
 
 
 def _has_rich() -> bool:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_history", "plot_responses", "plot_stability_map"]
+__all__ = ["plot_history", "plot_learning_curve", "plot_policy_vs_fixed", "plot_responses", "plot_stability_map"]
 
 
 def _figure(w: float, h: float):
@@ -115,6 +115,27 @@ def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
     ax.set_title("Held-out stiffnesses: PPO variable impedance (solid) vs best fixed (dashed)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
+    """Mean episode return vs environment steps from SB3's ``progress.csv`` (``rollout/ep_rew_mean``)."""
+    import csv
+
+    with open(progress_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("rollout/ep_rew_mean")]
+    x = np.array([float(r["time/total_timesteps"]) for r in rows])
+    y = np.array([float(r["rollout/ep_rew_mean"]) for r in rows])
+    fig = _figure(6.4, 4.0)
+    ax = fig.add_subplot()
+    ax.plot(x, y, "-", lw=1.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean episode return (last 100 episodes)")
+    ax.set_title("PPO training", fontsize=9)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

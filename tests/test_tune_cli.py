@@ -108,6 +108,7 @@ def test_train_ppo_quick_with_evaluation(tmp_path, tune_run):
     ctx = _ctx(tmp_path, "train ppo")
     m = train_ppo(cfg, ctx)
     assert m["timesteps"] >= 4096 and (ctx.out / "ppo_policy.zip").is_file()
+    assert (ctx.out / "sb3" / "progress.csv").is_file() and (ctx.out / "learning_curve.png").is_file()
     ev = json.loads((ctx.out / "evaluation.json").read_text())
     assert [r["env_stiffness"] for r in ev["per_stiffness"]] == [2e3, 2e6]
     assert isinstance(ev["policy_matches_fixed"], bool)

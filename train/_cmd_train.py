@@ -192,6 +192,9 @@ def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
             device=cfg.policy_device,
             verbose=0,
         )
+        from stable_baselines3.common.logger import configure
+
+        model.set_logger(configure(str(ctx.path("sb3")), ["csv"]))  # progress.csv next to the outputs
         t0 = time.perf_counter()
         model.learn(total_timesteps=cfg.total_timesteps, progress_bar=not ctx.json and _has_rich())
         wall = time.perf_counter() - t0
@@ -206,6 +209,9 @@ def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
             last_mean_episode_return=float(np.mean(ep)) if ep else None,
         )
         venv.close()
+        from envs._plots import plot_learning_curve
+
+        plot_learning_curve(ctx.path("sb3") / "progress.csv", ctx.path("learning_curve.png"))
         log.info(
             "PPO: %d steps in %.1f s, mean episode return %s",
             model.num_timesteps,

@@ -2,14 +2,15 @@
 # Issue-5 GPU run (datasets, pretraining, transfer, the MAE-vs-samples study, evaluation, benchmark) on the device
 # machine after the wheels are installed (../shared/GPU.md):
 #   export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_knife.sh [steps...]
-# Steps (default all, in order): data pretrain train eval study bench. Datasets and study checkpoints stay in
+# Steps (default all, in order): data pretrain train eval train_all eval_all study bench (train_all/eval_all: the
+# transfer with every layer trainable instead of the thesis's frozen last five). Datasets and study checkpoints stay in
 # $KNIFE_DATA (default /tmp/knife, too big to bring back); JSON, PNG, markdown and the final checkpoint go to $OUT.
 set -u
 OUT=${OUT:-runs/gpu_knife}
 D=${KNIFE_DATA:-/tmp/knife}
 mkdir -p "$OUT" "$D"
 export PYTHONUNBUFFERED=1
-steps=${*:-data pretrain train eval study bench}
+steps=${*:-data pretrain train eval train_all eval_all study bench}
 cfw() { python3 -m train.cli "$@"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 for s in $steps; do
@@ -34,6 +35,13 @@ for s in $steps; do
     eval)
       cfw knife eval --device cuda --checkpoint "$D/train/best.pt" --data "$D/target" --ood "$D/ood" --out "$OUT/eval" \
         --json > "$OUT/eval.json" 2> "$OUT/eval.log"; tail -3 "$OUT/eval.log" ;;
+    train_all)  # the same transfer, every layer trainable (not the thesis's frozen recipe)
+      cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train_all" \
+        --set train.epochs=15 --set train.model.trainable=all --json > "$OUT/train_all.json" 2> "$OUT/train_all.log"
+      tail -3 "$OUT/train_all.log"; cp "$D/train_all/loss.png" "$OUT/train_all_loss.png" 2>/dev/null ;;
+    eval_all)
+      cfw knife eval --device cuda --checkpoint "$D/train_all/best.pt" --data "$D/target" --ood "$D/ood" \
+        --out "$OUT/eval_all" --json > "$OUT/eval_all.json" 2> "$OUT/eval_all.log"; tail -3 "$OUT/eval_all.log" ;;
     study)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --samples 100 300 1000 3000 \
         --out "$D/study" --json > "$OUT/study.json" 2> "$OUT/study.log"; tail -3 "$OUT/study.log"
@@ -44,3 +52,6 @@ for s in $steps; do
   esac
 done
 ls -la "$OUT"
+# The device tool brings back at most 8 files from its $OUT: PACK=<file.tgz> packs this step's folder into one
+# (checkpoints excluded: copy the one you want next to it).
+if [ -n "${PACK:-}" ]; then tar czf "$PACK" --exclude='*.pt' -C "$(dirname "$OUT")" "$(basename "$OUT")"; fi

@@ -24,3 +24,6 @@ for s in $steps; do
   esac
 done
 ls -la "$OUT"
+# The device tool brings back at most 8 files from its $OUT: PACK=<file.tgz> packs this step's folder into one
+# (checkpoints excluded: copy the one you want next to it).
+if [ -n "${PACK:-}" ]; then tar czf "$PACK" --exclude='*.pt' -C "$(dirname "$OUT")" "$(basename "$OUT")"; fi

@@ -8,7 +8,8 @@ states. Rows:
 
 * ``warp_fd``       — the FD kernel on prepared link frames (CUDA: launches replayed from a CUDA graph);
 * ``warp_fk_fd``    — the public ``ForwardDynamics(q, q̇, F)`` path: input checks + FK kernel + FD kernel;
-* ``warp_fd_mixed`` — float32 tensors, float64 compute (``compute_dtype``), public path;
+* ``warp_fd_mixed`` — float32 tensors, float64 compute (the default ``compute_dtype`` for float32), public path;
+  the float32 rows of ``warp_fd``/``warp_fk_fd``/``torch_fd`` are pure float32 (``compute_dtype=float32``);
 * ``torch_fd``      — the same algorithm as batched torch ops on the same frames (``torch.linalg.cholesky``);
 * ``mujoco``        — a Python loop over ``mj_forward`` (qpos/qvel/xfrc_applied set per state, one core);
 * ``mujoco_c_only`` — ``mj_forward`` on one fixed state: the C cost without the Python binding overhead;
@@ -180,7 +181,7 @@ def bench_fd(fd_by_dtype, mj, n, rng, device, min_time, mujoco_max, rows):
             ref = fd.from_frames(frames, qdt, Ft, m, I)[0]
             diff = (torch_fd(fd, frames, qdt, Ft, m, I) - ref).norm(dim=-1) / ref.norm(dim=-1)
             rows[-1]["max_rel_diff_vs_warp"] = float(diff.max())
-    mixed = ForwardDynamics(model, device, torch.float32, compute_dtype=torch.float64)
+    mixed = ForwardDynamics(model, device, torch.float32)  # the default for float32: float64 compute
     a32 = tuple(torch.tensor(a, dtype=torch.float32, device=tdev) for a in (q, qd, F))
     t = timeit(lambda: mixed(*a32), sync, min_time, max_reps=200)
     rows.append({"impl": "warp_fd_mixed", "dtype": "float32/64", "n": n, "s_per_call": t, "evals_per_s": n / t})
@@ -283,7 +284,7 @@ def main(argv=None) -> int:
     csizes = [int(s) for s in (args.ctrl_sizes or ("1,1000,65536,1048576" if cuda else "1,1000")).split(",")]
     torch.set_num_threads(1)  # one core: the goal is "per core" against the single-threaded MuJoCo loop
     model = virtual_model(load_kr10("drill"))
-    fds = {dt: ForwardDynamics(model, device, dt) for dt in (torch.float32, torch.float64)}
+    fds = {dt: ForwardDynamics(model, device, dt, compute_dtype=dt) for dt in (torch.float32, torch.float64)}
     m_mj = mujoco.MjModel.from_xml_string(to_mjcf(model, gravity=False, actuators=False, armature=(0.0,) * 6))
     mj = (m_mj, mujoco.MjData(m_mj))
     rng = np.random.default_rng(0)

@@ -284,7 +284,7 @@ class ComplianceController:
         self.dtype = dtype
         cfg, g = self.config, self.config.gains
         vm = virtual_model(self.model, g.mass, g.inertia_matrix(), cfg.link_mass, cfg.link_inertia)
-        self.fd = ForwardDynamics(vm, self.device, dtype)
+        self.fd = ForwardDynamics(vm, self.device, dtype, compute_dtype=dtype)  # float32: the speed mode
         self.kinematics = self.fd.kinematics
         tk = {"dtype": dtype, "device": self.device.torch}
         self._q_lo = torch.as_tensor(self.model.q_lower + cfg.limit_margin, **tk)

@@ -304,10 +304,12 @@ class ForwardDynamics:
             ``model.inertials`` (link_1 … link_6), the end effector from ``model.tool.inertial``.
         device: ``auto|cpu|cuda[:N]`` or a resolved :class:`~cfw_learn.Device`.
         dtype: ``torch.float64`` (default) or ``torch.float32``: the dtype of inputs and results.
-        compute_dtype: Precision of the FK and FD kernels (default ``dtype``). ``dtype=float32`` with
-            ``compute_dtype=float64`` keeps float32 tensors at the interface and float64 accuracy: pure
-            float32 loses up to about ``cond(D)·2⁻²⁴`` in ``q̈``, and ``cond(D)`` reaches ~1e6 near singular
-            poses with the default small link inertias (median ~3e3).
+        compute_dtype: Precision of the FK and FD kernels (default ``float64`` for either ``dtype``): with
+            ``dtype=float32`` the tensors at the interface are float32 and ``q̈`` keeps float64 accuracy
+            (within 1e-5 relative of MuJoCo, tested). ``compute_dtype=float32`` is the opt-in speed mode:
+            pure float32 arithmetic loses up to about ``cond(D)·2⁻²⁴`` in ``q̈``, and ``cond(D)`` reaches ~1e6
+            near singular poses with the default small link inertias (median ~3e3), so it cannot meet 1e-5
+            there (measured max 1e-2, median below 1e-5).
 
     Attributes:
         kinematics: The :class:`~cfw_learn.Kinematics` that provides the link frames.
@@ -322,7 +324,7 @@ class ForwardDynamics:
         dtype: torch.dtype = torch.float64,
         compute_dtype: torch.dtype | None = None,
     ):
-        compute_dtype = dtype if compute_dtype is None else compute_dtype
+        compute_dtype = torch.float64 if compute_dtype is None else compute_dtype
         for name, dt in (("dtype", dtype), ("compute_dtype", compute_dtype)):
             if dt not in _DTYPES:
                 raise ValueError(f"{name} must be torch.float32 or torch.float64, got {dt}")

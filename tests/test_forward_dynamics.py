@@ -93,10 +93,12 @@ def test_float64_matches_mujoco(vmodel, states, reference):
     np.testing.assert_allclose(Cqd, bias, rtol=0, atol=1e-12 * np.abs(bias).max(), err_msg="C(q, q̇) q̇ vs qfrc_bias")
 
 
-def test_float32_mixed_precision_meets_issue_bar(vmodel, states):
+def test_float32_meets_issue_bar(vmodel, states):
+    """float32 tensors in and out, the default float64 arithmetic inside: within 1e-5 of MuJoCo everywhere."""
     q, qd, F = (a.astype(np.float32) for a in states)
     ref = mujoco_fd(vmodel, *(a.astype(np.float64) for a in (q, qd, F)))[0]
-    fd = ForwardDynamics(vmodel, "cpu", torch.float32, compute_dtype=torch.float64)
+    fd = ForwardDynamics(vmodel, "cpu", torch.float32)
+    assert fd.compute_dtype == torch.float64
     qdd = fd(torch.from_numpy(q), torch.from_numpy(qd), torch.from_numpy(F))
     assert qdd.dtype == torch.float32
     err = rel_err(qdd.double().numpy(), ref)
@@ -104,10 +106,10 @@ def test_float32_mixed_precision_meets_issue_bar(vmodel, states):
 
 
 def test_float32_kernel_error_is_bounded_by_conditioning(vmodel, states):
-    """Pure float32 cannot reach 1e-5 on ill-conditioned D (cond up to ~1e6 near singular poses)."""
+    """Pure float32 (opt-in) cannot reach 1e-5 on ill-conditioned D (cond up to ~1e6 near singular poses)."""
     q, qd, F = (a.astype(np.float32) for a in states)
     ref, M, _ = mujoco_fd(vmodel, *(a.astype(np.float64) for a in (q, qd, F)))
-    fd = ForwardDynamics(vmodel, "cpu", torch.float32)
+    fd = ForwardDynamics(vmodel, "cpu", torch.float32, compute_dtype=torch.float32)
     err = rel_err(fd(torch.from_numpy(q), torch.from_numpy(qd), torch.from_numpy(F)).double().numpy(), ref)
     bound = K_COND * np.linalg.cond(M) * U32
     np.testing.assert_array_less(err, bound, err_msg="float32 error exceeds K·cond(D)·u")

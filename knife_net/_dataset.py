@@ -38,7 +38,7 @@ from torch.utils.data import Dataset
 from cfw_learn import Config, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 from ._model import LABEL_KEYS, LabelScaler
-from ._preprocess import IMAGENET_MEAN, IMAGENET_STD, PreprocessParams, preprocess_image
+from ._preprocess import IMAGENET_MEAN, IMAGENET_STD, PreprocessParams, preprocess_image, preprocess_uint8
 
 log = logging.getLogger(__name__)
 
@@ -697,10 +697,7 @@ class KnifeDataset(Dataset):
         return out
 
     def _uint8_one(self, i: int, out: np.ndarray) -> None:
-        x = preprocess_image(self.read_rgb(i), self.preprocess)  # THE preprocessing, then undo the normalization
-        u = (x.transpose(1, 2, 0) * IMAGENET_STD + IMAGENET_MEAN) * np.float32(255.0)
-        np.rint(u, out=u)
-        out[...] = np.clip(u, 0, 255).astype(np.uint8)
+        out[...] = preprocess_uint8(self.read_rgb(i), self.preprocess)  # preprocess_image before its normalization
 
     def load_uint8(self, workers: int | None = None, progress: bool = False) -> np.ndarray:
         """All frames preprocessed (crop → brightness/contrast → resize) but not normalized: uint8 ``(N, S, S, 3)``.

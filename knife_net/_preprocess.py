@@ -14,7 +14,14 @@ import numpy as np
 
 from cfw_learn import Config
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PreprocessParams", "preprocess_batch", "preprocess_image"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "PreprocessParams",
+    "preprocess_batch",
+    "preprocess_image",
+    "preprocess_uint8",
+]
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -61,8 +68,8 @@ def _check_image(img: np.ndarray) -> None:
         raise ValueError(f"image: expected a uint8 array of shape (H, W, 3) in RGB order, got {got}")
 
 
-def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray | None = None) -> np.ndarray:
-    """One RGB uint8 ``(H, W, 3)`` image → normalized float32 ``(3, S, S)`` (written into ``out`` if given)."""
+def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
+    """One RGB uint8 ``(H, W, 3)`` image → crop → brightness/contrast → resize: uint8 ``(S, S, 3)``, not normalized."""
     _check_image(img)
     h, w = img.shape[:2]
     x0, y0, x1, y1 = params.roi_pixels(w, h)
@@ -71,7 +78,13 @@ def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray 
         crop = cv2.convertScaleAbs(crop, alpha=float(params.contrast), beta=float(params.brightness))
     s = params.input_size
     interp = cv2.INTER_AREA if crop.shape[0] >= s and crop.shape[1] >= s else cv2.INTER_LINEAR
-    small = cv2.resize(crop, (s, s), interpolation=interp)
+    return cv2.resize(crop, (s, s), interpolation=interp)
+
+
+def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray | None = None) -> np.ndarray:
+    """One RGB uint8 ``(H, W, 3)`` image → normalized float32 ``(3, S, S)`` (written into ``out`` if given)."""
+    small = preprocess_uint8(img, params)
+    s = params.input_size
     x = (small.astype(np.float32) * np.float32(1.0 / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
     chw = x.transpose(2, 0, 1)
     if out is None:

@@ -112,14 +112,6 @@ class _GraphEntry(NamedTuple):
     y: torch.Tensor  # static output, (b, 3) float32 on the device
 
 
-def _scaler_affine(label_ranges: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo, span)`` of the label scaler, taken from ``knife_net._model.LabelScaler`` (the one implementation)."""
-    scaler = LabelScaler(label_ranges)
-    lo = np.asarray(scaler.denormalize(np.zeros((1, 3), dtype=np.float64)), dtype=np.float64).reshape(3)
-    hi = np.asarray(scaler.denormalize(np.ones((1, 3), dtype=np.float64)), dtype=np.float64).reshape(3)
-    return lo, hi - lo
-
-
 class KnifeEstimator:
     """Image(s) → ``(Δx mm, Δz mm, Δφ deg)`` with a trained knife model.
 
@@ -172,7 +164,8 @@ class KnifeEstimator:
             log.info("KnifeEstimator: torch.set_num_threads(%d)", threads)
         self.device = resolve_device(device)
         self.preprocess = preprocess
-        self.label_ranges = LabelScaler(label_ranges).to_dict()  # validates: ValueError naming a bad range
+        scaler = LabelScaler(label_ranges)  # validates: ValueError naming a bad range
+        self.label_ranges = scaler.to_dict()
         self.batch_size_max = batch_size_max
         self.channels_last = bool(channels_last)
         self.precision = precision
@@ -181,8 +174,6 @@ class KnifeEstimator:
         s = preprocess.input_size
         self.input_shape = (3, s, s)
 
-        lo, span = _scaler_affine(label_ranges)
-        self._lo, self._span = lo, span
         net = copy.deepcopy(model).float().eval()
         for p in net.parameters():
             p.requires_grad_(False)
@@ -191,7 +182,7 @@ class KnifeEstimator:
         dtype = _PRECISIONS[precision]
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
         net = net.to(device=self.device.torch, dtype=dtype, memory_format=fmt)
-        core = _Denormalized(net, torch.from_numpy(lo), torch.from_numpy(span), dtype, self.channels_last)
+        core = _Denormalized(net, torch.from_numpy(scaler.lo), torch.from_numpy(scaler.span), dtype, self.channels_last)
         core = core.to(self.device.torch).eval()
         self._core = core
         self._fn: nn.Module = core

@@ -342,15 +342,12 @@ class KnifeEstimator:
         with torch.inference_mode():
             if not self.device.is_cuda:
                 return self._fn(self._host[:b]).double().numpy()
-            if self.cuda_graph:
-                entry = self._graph(b)
-                if entry.graph is not None:
-                    entry.x.copy_(self._host[:b], non_blocking=True)
-                    entry.graph.replay()
-                    y = entry.y
-                else:
-                    y = self._fn(self._host[:b].to(self.device.torch, non_blocking=True))
-            else:
+            entry = self._graph(b) if self.cuda_graph else None
+            if entry is not None and entry.graph is not None:
+                entry.x.copy_(self._host[:b], non_blocking=True)
+                entry.graph.replay()
+                y = entry.y
+            else:  # eager: no graphs, or capture failed for this batch size
                 y = self._fn(self._host[:b].to(self.device.torch, non_blocking=True))
             self._host_out[:b].copy_(y, non_blocking=True)
             torch.cuda.current_stream(self.device.torch).synchronize()

@@ -41,6 +41,7 @@ __all__ = [
     "LabelScaler",
     "ModelConfig",
     "build_model",
+    "checkpoint_model_config",
     "imagenet_weights_path",
     "load_checkpoint",
     "load_weights",
@@ -382,6 +383,22 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         FileNotFoundError: no such file.
         ValueError: not a knife checkpoint, or an unsupported version (both named in the message).
     """
+    ckpt = _read_checkpoint(path, map_location)
+    model = KnifeNet(ModelConfig.from_dict(ckpt["model"], where=str(path)))
+    model.load_state_dict(ckpt["model_state"], strict=True)
+    model.label_ranges = LabelScaler(ckpt["label_ranges"]).to_dict()
+    model.preprocess = dict(ckpt.get("preprocess") or {})
+    model.to(map_location).eval()
+    return model, ckpt
+
+
+def checkpoint_model_config(path: str | os.PathLike) -> ModelConfig:
+    """The architecture (:class:`ModelConfig`) stored in a knife checkpoint (same errors as :func:`load_checkpoint`)."""
+    return ModelConfig.from_dict(_read_checkpoint(path, "cpu")["model"], where=str(path))
+
+
+def _read_checkpoint(path: str | os.PathLike, map_location: str | torch.device) -> dict:
+    """The checkpoint dict, its format and version checked."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
@@ -393,9 +410,4 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise ValueError(
             f"checkpoint {str(path)!r}: version {ckpt.get('version')!r}, this code reads version {CHECKPOINT_VERSION}"
         )
-    model = KnifeNet(ModelConfig.from_dict(ckpt["model"], where=str(path)))
-    model.load_state_dict(ckpt["model_state"], strict=True)
-    model.label_ranges = LabelScaler(ckpt["label_ranges"]).to_dict()
-    model.preprocess = dict(ckpt.get("preprocess") or {})
-    model.to(map_location).eval()
-    return model, ckpt
+    return ckpt

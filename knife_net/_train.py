@@ -33,7 +33,15 @@ from torch import nn
 from cfw_learn import Config, atomic_write_bytes, atomic_write_json, check, check_positive, resolve_device
 
 from ._dataset import KnifeDataset, dataset_hash, normalize_uint8
-from ._model import LABEL_KEYS, KnifeNet, LabelScaler, ModelConfig, build_model, save_checkpoint
+from ._model import (
+    LABEL_KEYS,
+    KnifeNet,
+    LabelScaler,
+    ModelConfig,
+    build_model,
+    checkpoint_model_config,
+    save_checkpoint,
+)
 
 log = logging.getLogger(__name__)
 
@@ -568,8 +576,7 @@ def transfer(
     The architecture (width, head) comes from the checkpoint; ``cfg.model.trainable`` and ``cfg.model.dropout``
     from ``cfg``.
     """
-    ckpt = torch.load(Path(pretrained), map_location="cpu", weights_only=True)
-    arch = ModelConfig.from_dict(ckpt["model"])
+    arch = checkpoint_model_config(pretrained)
     model_cfg = dataclasses.replace(arch, trainable=cfg.model.trainable, dropout=cfg.model.dropout)
     cfg = dataclasses.replace(cfg, model=model_cfg, weights=str(pretrained))
     return train(cfg, train_ds, val_ds, out_dir, progress)

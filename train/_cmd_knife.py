@@ -258,8 +258,6 @@ def _scalars(d: dict) -> dict:
 
 
 def _study_run(cfg: KnifeTrainConfig, tcfg, n: int, arm: str, tr, va, out: Path) -> dict:
-    import torch
-
     kn = _knife()
     bs = max(8, min(tcfg.batch_size, n // 2))
     epochs = max(2, math.ceil(cfg.study_steps / max(1, n // bs)))
@@ -269,7 +267,7 @@ def _study_run(cfg: KnifeTrainConfig, tcfg, n: int, arm: str, tr, va, out: Path)
     if arm == "transfer":
         kn.transfer(t, cfg.pretrained, tr, va, out, progress=False)
     else:  # the same architecture as the transfer arm (the pretrained checkpoint's), every layer trained
-        arch = kn.ModelConfig.from_dict(torch.load(cfg.pretrained, map_location="cpu", weights_only=True)["model"])
+        arch = kn.checkpoint_model_config(cfg.pretrained)
         t = dataclasses.replace(t, weights="none", model=dataclasses.replace(arch, trainable="all"))
         kn.train(t, tr, va, out, progress=False)
     return {"n_samples": n, "method": arm, "epochs": epochs, "batch_size": bs}

@@ -379,7 +379,6 @@ class DatasetWriter:
                 f"params keys {list(params)} differ from the columns {self._columns[6:]} of earlier rows"
             )
         self._ids.add(ident)
-        self._state_split[sid] = split
         self._pending.append(self._pool.submit(self._write_pair, ident, rgb.copy(), depth.copy()))
         self._rows.append([ident, *(_fmt(v) for v in vals), split, sid, *(_fmt(v) for v in params.values())])
         self._unflushed += 1

@@ -41,7 +41,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from cfw_learn import Config, resolve_device, warp_module
+from cfw_learn import Config, axis_angle_to_matrix, resolve_device, warp_module
 
 log = logging.getLogger(__name__)
 
@@ -391,15 +391,6 @@ def randomization_profile(name: str) -> RandomizationParams:
     raise ValueError(f"randomization profile must be 'train', 'ood' or 'none', got {name!r}")
 
 
-def _rotvec_to_mat(v: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(v))
-    if th < 1e-12:
-        return np.eye(3)
-    k = v / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
-
-
 class KnifeSim:
     """Batched knife worlds on MuJoCo Warp: tip loads → quasi-static settle → ground truth and RGB-D renders.
 
@@ -590,11 +581,12 @@ class KnifeSim:
         axis = rng.normal(size=(B, 3))
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         ang = rng.uniform(-params.cam_rot_jitter_deg, params.cam_rot_jitter_deg, B)
+        R_jitter = axis_angle_to_matrix(axis * np.radians(ang)[:, None])
         cam_pos = np.zeros((B, 1, 3))
         cam_quat = np.zeros((B, 1, 4))
         for w in range(B):
             T = self.T_mount_cam_nominal.copy()
-            T[:3, :3] = _rotvec_to_mat(axis[w] * np.radians(ang[w])) @ T[:3, :3]
+            T[:3, :3] = R_jitter[w] @ T[:3, :3]
             T[:3, 3] += dp[w] * 1e-3
             cam_pos[w, 0] = T[:3, 3]
             cam_quat[w, 0] = _mj_cam_quat(T)

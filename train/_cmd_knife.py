@@ -131,7 +131,7 @@ def make_dataset(cfg: MakeDatasetConfig, ctx: RunContext) -> dict:
         else {int(s): cfg.split for s in state_ids}
     )
     generator = {**cfg.to_dict(), "label_scale": "nominal 100 mm knife" if cfg.source_knives else "mm"}
-    meta = kn.sim_dataset_meta(nominal, cfg.camera, cfg.phi_max_deg, 128, generator)
+    meta = kn.sim_dataset_meta(nominal, cfg.camera, cfg.phi_max_deg, kn.PreprocessParams().input_size, generator)
     total = n_states * fps * len(knives)
     t0 = time.perf_counter()
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)

@@ -188,11 +188,20 @@ class KnifeNet(nn.Module):
         self._frozen_bn: list[nn.Module] = []
         self.set_trainable(cfg.trainable)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, 3, S, S)`` normalized images → ``(B, 3)`` labels in ``[0, 1]`` space."""
-        f = self.features(x)
+    def forward(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """``(B, 3, S, S)`` normalized images → ``(B, 3)`` labels in ``[0, 1]`` space.
+
+        With ``start > 0``, ``x`` is the output of ``features[start - 1]`` (what training caches for a frozen
+        prefix, :attr:`frozen_blocks`) and only ``features[start:]`` and the head run.
+        """
+        f = self.features[start:](x) if start < len(self.features) else x
         f = torch.flatten(nn.functional.adaptive_avg_pool2d(f, 1), 1)
         return self.head(f)
+
+    @property
+    def frozen_blocks(self) -> int:
+        """Number of leading ``features`` blocks that do not train (0 with ``trainable="all"``)."""
+        return len(self.features) - trainable_blocks(self.cfg.trainable, len(self.features))
 
     def set_trainable(self, trainable: str | int) -> None:
         """Freeze everything but the head and the last N backbone blocks (see :class:`ModelConfig`)."""

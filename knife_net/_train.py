@@ -91,6 +91,11 @@ class TrainConfig(Config):
         recalibrate_bn: before each evaluation, re-estimate the running statistics of the *trainable* BatchNorm
             layers as the exact average over this many training batches (0 = off; frozen BatchNorm is never
             touched). Helps short runs, where momentum-averaged statistics lag the weights.
+        cache_frozen_gb: with a frozen prefix (``model.trainable`` other than ``all``) and no on-device
+            augmentation, run the frozen blocks once over the training and validation images and train on their
+            output, if it fits in this many GB (0 = never). Same result as running them every step — frozen
+            blocks are in eval mode and never change — but each step runs only the trainable tail (≈ 15× faster
+            at ``last5`` on the CPU).
     """
 
     epochs: int = 30
@@ -116,6 +121,7 @@ class TrainConfig(Config):
     grad_clip: float = 0.0
     eval_batch_size: int = 1024
     recalibrate_bn: int = 0
+    cache_frozen_gb: float = 4.0
 
     def validate(self) -> None:
         super().validate()
@@ -129,7 +135,8 @@ class TrainConfig(Config):
             v = getattr(self, name)
             check(isinstance(v, int) and v >= 1, name, v, "an int >= 1")
         check_positive("lr", self.lr)
-        for name in ("weight_decay", "warmup_epochs", "aug_brightness", "aug_contrast", "aug_noise", "grad_clip"):
+        nonneg = ("weight_decay", "warmup_epochs", "aug_brightness", "aug_contrast", "aug_noise", "grad_clip")
+        for name in (*nonneg, "cache_frozen_gb"):
             v = getattr(self, name)
             check(math.isfinite(v) and v >= 0, name, v, "a finite number >= 0")
         check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", self.min_lr_ratio, "a number in [0, 1]")
@@ -175,22 +182,46 @@ def metrics_from_predictions(
     return out
 
 
+def _model_input(x: torch.Tensor, start: int, fmt: torch.memory_format) -> torch.Tensor:
+    """A batch for ``model(·, start)``: uint8 ``(B, S, S, 3)`` images normalized, or cached features as they are."""
+    return (normalize_uint8(x) if start == 0 else x).contiguous(memory_format=fmt)
+
+
 @torch.no_grad()
 def _predict_tensor(
-    model: nn.Module, x_u8: torch.Tensor, batch_size: int, amp: bool, channels_last: bool
+    model: nn.Module, x: torch.Tensor, batch_size: int, amp: bool, channels_last: bool, start: int = 0
 ) -> torch.Tensor:
-    """Normalized predictions ``(N, 3)`` float32 for uint8 ``(N, S, S, 3)`` images on the model's device."""
+    """Normalized predictions ``(N, 3)`` float32 on the model's device.
+
+    ``x``: uint8 ``(N, S, S, 3)`` images, or with ``start > 0`` their cached ``features[start - 1]`` output.
+    """
     was_training = model.training
     model.eval()
-    dev = x_u8.device
+    dev = x.device
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
     outs = []
-    for i in range(0, len(x_u8), batch_size):
-        xb = normalize_uint8(x_u8[i : i + batch_size])
-        xb = xb.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    for i in range(0, len(x), batch_size):
+        xb = _model_input(x[i : i + batch_size], start, fmt)
         with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp and dev.type == "cuda"):
-            outs.append(model(xb).float())
+            outs.append(model(xb, start).float())
     model.train(was_training)
     return torch.cat(outs) if outs else torch.empty((0, 3), device=dev)
+
+
+@torch.no_grad()
+def _frozen_features(
+    model: KnifeNet, x_u8: torch.Tensor, start: int, batch_size: int, amp: bool, fmt: torch.memory_format
+) -> torch.Tensor:
+    """Output of the frozen blocks ``features[:start]`` for every image (bf16 under CUDA autocast, else float32)."""
+    prefix = model.features[:start]
+    was_training = model.training
+    model.eval()
+    outs = []
+    for i in range(0, len(x_u8), batch_size):
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+            outs.append(prefix(_model_input(x_u8[i : i + batch_size], 0, fmt)))
+    model.train(was_training)
+    return torch.cat(outs)
 
 
 def predict(
@@ -360,8 +391,13 @@ def _augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.T
 
 
 @torch.no_grad()
-def recalibrate_bn(model: KnifeNet, x_u8: torch.Tensor, batches: int, batch_size: int, gen: torch.Generator) -> None:
-    """Reset the trainable BatchNorm layers' running stats and re-estimate them over random training batches."""
+def recalibrate_bn(
+    model: KnifeNet, x: torch.Tensor, batches: int, batch_size: int, gen: torch.Generator, start: int = 0
+) -> None:
+    """Reset the trainable BatchNorm layers' running stats and re-estimate them over random training batches.
+
+    ``x``: uint8 ``(N, S, S, 3)`` training images, or with ``start > 0`` their cached ``features[start - 1]`` output.
+    """
     frozen = {id(m) for m in model._frozen_bn}
     bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
     if not bns or batches <= 0:
@@ -373,14 +409,32 @@ def recalibrate_bn(model: KnifeNet, x_u8: torch.Tensor, batches: int, batch_size
         m.reset_running_stats()
         m.momentum = None  # cumulative moving average = exact mean over the batches
         m.train()
-    fmt = next(model.parameters()).is_contiguous(memory_format=torch.channels_last)
+    cl = next(model.parameters()).is_contiguous(memory_format=torch.channels_last)
+    fmt = torch.channels_last if cl else torch.contiguous_format
     for _ in range(batches):
-        idx = torch.randint(0, len(x_u8), (min(batch_size, len(x_u8)),), device=x_u8.device, generator=gen)
-        xb = normalize_uint8(x_u8[idx])
-        model(xb.contiguous(memory_format=torch.channels_last) if fmt else xb.contiguous())
+        idx = torch.randint(0, len(x), (min(batch_size, len(x)),), device=x.device, generator=gen)
+        model(_model_input(x[idx], start, fmt), start)
     for m, mom in zip(bns, momenta, strict=True):
         m.momentum = mom
     model.train(was_training)
+
+
+def _cache_start(
+    model: KnifeNet, cfg: TrainConfig, x_tr: torch.Tensor, n_val: int, amp: bool, fmt: torch.memory_format
+) -> int:
+    """Blocks to cache: the model's frozen prefix if caching is on, possible and fits, else 0."""
+    start = model.frozen_blocks
+    if start == 0 or cfg.cache_frozen_gb <= 0:
+        return 0
+    if cfg.aug_brightness > 0 or cfg.aug_contrast > 0 or cfg.aug_noise > 0:
+        log.info("on-device augmentation is on: the frozen blocks run every step (no feature cache)")
+        return 0
+    one = _frozen_features(model, x_tr[:1], start, 1, amp, fmt)
+    gb = one.numel() * one.element_size() * (len(x_tr) + n_val) / 1e9
+    if gb > cfg.cache_frozen_gb:
+        log.info("feature cache would take %.2f GB > cache_frozen_gb=%g: no cache", gb, cfg.cache_frozen_gb)
+        return 0
+    return start
 
 
 def _subsample(ds: KnifeDataset, n: int, seed: int) -> KnifeDataset:
@@ -458,6 +512,15 @@ def train(
     log.info(
         "model: %d parameters, %d trainable (trainable=%r)", counts["total"], counts["trainable"], cfg.model.trainable
     )
+    start, cache_s = _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt), 0.0
+    if start:
+        tc = time.perf_counter()
+        # training-batch chunks: the step at this size fits, and on the CPU 1024-image chunks ran at half the rate
+        x_tr = _frozen_features(model, x_tr, start, cfg.batch_size, amp, fmt)
+        if x_va is not None:
+            x_va = _frozen_features(model, x_va, start, cfg.batch_size, amp, fmt)
+        cache_s = time.perf_counter() - tc
+        log.info("cached the output of the %d frozen blocks %s in %.1f s", start, tuple(x_tr.shape[1:]), cache_s)
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, fused=cuda or None)
     n = len(x_tr)
     bs = min(cfg.batch_size, n)
@@ -489,9 +552,9 @@ def train(
         loss_sum = torch.zeros((), device=dev)
         for s in range(steps_per_epoch):
             idx = perm[s * bs : (s + 1) * bs]
-            xb = _augment(normalize_uint8(x_tr[idx]), cfg, gen).contiguous(memory_format=fmt)
+            xb = x_tr[idx] if start else _augment(normalize_uint8(x_tr[idx]), cfg, gen)
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
-                pred = model(xb)
+                pred = model(xb.contiguous(memory_format=fmt), start)
             loss = nn.functional.mse_loss(pred.float(), y_tr[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -506,8 +569,8 @@ def train(
         t_train += time.perf_counter() - te
         row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "lr": sched.get_last_lr()[0]}
         if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
-            recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen)
-            yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl)
+            recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
+            yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl, start)
             row["val_loss"] = float(nn.functional.mse_loss(yp, y_va))
             last_val = metrics_from_predictions(
                 scaler.denormalize(yp.double().cpu().numpy()), val_ds.labels, scaler.to_dict()
@@ -524,7 +587,7 @@ def train(
         history.append(row)
         log.info("epoch %d: %s", epoch, {k: v for k, v in row.items() if k != "val"})
     if x_va is None:
-        recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen)
+        recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
     save_checkpoint(out / "last.pt", model, epoch=cfg.epochs, metrics=last_val or {}, **ckpt_meta)
     if best is None:  # no validation set: the last epoch is the best
         best_epoch = cfg.epochs
@@ -541,6 +604,8 @@ def train(
         "val_samples": 0 if x_va is None else len(x_va),
         "seconds": seconds,
         "train_images_per_s": steps_per_epoch * bs * cfg.epochs / max(t_train, 1e-9),
+        "cached_frozen_blocks": start,
+        "cache_seconds": cache_s,
         "parameters": counts,
         "device": str(dev),
         "dataset_hash": ckpt_meta["dataset_hash"],

@@ -3,6 +3,7 @@ backbone bit-identical; metrics against a NumPy reference; plots."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -100,6 +101,28 @@ def test_pretrain_then_transfer_keeps_frozen_backbone(toy_sets, tmp_path):
             assert same, f"frozen {k} changed during transfer (params and BatchNorm running stats)"
     for k in ("features.18.0.weight", "features.18.1.running_var", "head.6.weight"):
         assert not torch.equal(ft["model_state"][k], pre["model_state"][k]), f"trainable {k} did not move"
+
+
+def test_frozen_feature_cache_equals_running_the_frozen_blocks(toy_sets, tmp_path):
+    """Reference: the same run with the frozen prefix executed every step (``cache_frozen_gb=0``)."""
+    tr, va, _ = toy_sets
+    src = pretrain(_cfg(epochs=1, model=SMALL), tr, va, tmp_path / "pre", progress=False)["last_checkpoint"]
+    cfg = _cfg(epochs=2, model=ModelConfig(width_mult=0.35, head=(64, 32, 16), trainable=3), seed=3)
+    cached = transfer(cfg, src, tr, va, tmp_path / "cached", progress=False)
+    plain = transfer(dataclasses.replace(cfg, cache_frozen_gb=0.0), src, tr, va, tmp_path / "plain", progress=False)
+    assert cached["cached_frozen_blocks"] == 16 and plain["cached_frozen_blocks"] == 0
+    for a, b in zip(cached["history"], plain["history"], strict=True):  # float32 rounding of other batch shapes
+        np.testing.assert_allclose(a["train_loss"], b["train_loss"], rtol=1e-4)
+        np.testing.assert_allclose(a["val_loss"], b["val_loss"], rtol=1e-4)
+    sa = load_checkpoint(cached["last_checkpoint"])[1]["model_state"]
+    sb = load_checkpoint(plain["last_checkpoint"])[1]["model_state"]
+    for k, v in sa.items():
+        if v.is_floating_point():
+            torch.testing.assert_close(v, sb[k], rtol=1e-4, atol=1e-5, msg=k)
+    # on-device augmentation or a cache bigger than the limit: the frozen blocks run every step
+    for name, kw in (("aug", {"aug_noise": 0.01}), ("big", {"cache_frozen_gb": 1e-9})):
+        run = transfer(dataclasses.replace(cfg, epochs=1, **kw), src, tr, None, tmp_path / name, progress=False)
+        assert run["cached_frozen_blocks"] == 0, name
 
 
 def _reference_metrics(pred, true, span):

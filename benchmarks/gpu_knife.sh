@@ -17,7 +17,7 @@ for s in $steps; do
   echo "=== $s $(date +%T)"
   case $s in
     data)
-      cfw knife make-dataset --device cuda --out "$D/target" --set n_states=6000 --set frames_per_state=4 \
+      cfw knife make-dataset --device cuda --out "$D/target" --set n_states=16000 --set frames_per_state=2 \
         --set 'fractions=[0.7,0.05,0.25]' --set seed=1 --json > "$OUT/ds_target.json" 2> "$OUT/ds_target.log"
       cfw knife make-dataset --device cuda --out "$D/ood" --set profile=ood --set split=ood --set n_states=1500 \
         --set seed=2 --json > "$OUT/ds_ood.json" 2> "$OUT/ds_ood.log"
@@ -25,12 +25,12 @@ for s in $steps; do
         --set frames_per_state=2 --set 'fractions=[0.95,0.05,0.0]' --set seed=3 --json > "$OUT/ds_source.json" 2> "$OUT/ds_source.log"
       tail -2 "$OUT"/ds_*.log ;;
     pretrain)
-      cfw knife pretrain --device cuda --data "$D/source" --out "$D/pretrain" --set train.epochs=10 \
+      cfw knife pretrain --device cuda --data "$D/source" --out "$D/pretrain" --set train.epochs=8 \
         --json > "$OUT/pretrain.json" 2> "$OUT/pretrain.log"; tail -3 "$OUT/pretrain.log"
       cp "$D/pretrain/loss.png" "$OUT/pretrain_loss.png" 2>/dev/null ;;
     train)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train" \
-        --set train.epochs=15 --json > "$OUT/train.json" 2> "$OUT/train.log"; tail -3 "$OUT/train.log"
+        --set train.epochs=30 --json > "$OUT/train.json" 2> "$OUT/train.log"; tail -3 "$OUT/train.log"
       cp "$D/train/best.pt" "$OUT/knife_target_best.pt"; cp "$D/train/loss.png" "$OUT/train_loss.png" 2>/dev/null ;;
     eval)
       cfw knife eval --device cuda --checkpoint "$D/train/best.pt" --data "$D/target" --ood "$D/ood" --out "$OUT/eval" \

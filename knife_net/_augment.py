@@ -36,7 +36,7 @@ class AugmentParams(Config):
     gain: tuple[float, float] = (0.8, 1.2)
     offset: tuple[float, float] = (-12.0, 12.0)
     gamma: tuple[float, float] = (0.85, 1.15)
-    blur_sigma_px: tuple[float, float] = (0.0, 0.8)
+    blur_sigma_px: tuple[float, float] = (0.0, 1.1)
     noise_sigma: tuple[float, float] = (0.0, 4.0)
     jpeg_quality: tuple[float, float] = (60.0, 95.0)
     jpeg_prob: float = 0.5
@@ -56,7 +56,7 @@ class AugmentParams(Config):
 
 
 def augment_profile(name: str) -> AugmentParams:
-    """``"train"``, ``"ood"`` (blur sigma 1.2–2.0 px, beyond training's 0.8) or ``"none"`` (identity)."""
+    """``"train"``, ``"ood"`` (blur sigma 1.2–2.0 px, beyond training's 1.1) or ``"none"`` (identity)."""
     if name == "train":
         return AugmentParams()
     if name == "ood":

@@ -340,19 +340,21 @@ class RandomizationParams(Config):
 
     Ranges are ``(lo, hi)`` of uniform draws. Plaster smudges occlude dots by recolouring the chosen dots with the
     plaster colour (done here, through ``geom_rgba``); the ``ood`` profile occludes exactly 20 % of the dots.
+    Every ``ood`` range lies outside the defaults (tint 0.20 vs ≤ 0.12, diffuse 0.9–1.1 vs ≤ 0.85, ambient
+    0.02–0.08 vs ≥ 0.09, elevation 15–35° vs ≥ 38°, smudges 20 % vs ≤ 15 %).
     """
 
     blade_grey: tuple[float, float] = (0.55, 0.85)
-    tint: float = 0.04  # per-channel colour tint amplitude of blade/light
+    tint: float = 0.12  # per-channel colour tint amplitude of blade/light
     dot_contrast: tuple[float, float] = (0.65, 0.95)  # 1 = black dots
     dot_scale: tuple[float, float] = (0.85, 1.15)  # dot diameter factor
-    smudge_frac: tuple[float, float] = (0.0, 0.10)  # fraction of dots under plaster
+    smudge_frac: tuple[float, float] = (0.0, 0.15)  # fraction of dots under plaster
     background_grey: tuple[float, float] = (0.15, 0.85)
     clamp_grey: tuple[float, float] = (0.05, 0.35)
     light_diffuse: tuple[float, float] = (0.45, 0.85)
-    light_ambient: tuple[float, float] = (0.12, 0.35)
+    light_ambient: tuple[float, float] = (0.09, 0.35)
     light_offset_m: float = 0.08  # light position jitter (each axis, ± m)
-    light_elevation_deg: tuple[float, float] = (45.0, 90.0)  # elevation of the light above the blade plane
+    light_elevation_deg: tuple[float, float] = (38.0, 90.0)  # elevation of the light above the blade plane
     cam_pos_jitter_mm: float = 1.5  # mount tolerance, ± per axis
     cam_rot_jitter_deg: float = 0.75  # mount tolerance, rotation about a random axis
 

@@ -94,8 +94,8 @@ class TrainConfig(Config):
         cache_frozen_gb: with a frozen prefix (``model.trainable`` other than ``all``) and no on-device
             augmentation, run the frozen blocks once over the training and validation images and train on their
             output, if it fits in this many GB (0 = never). Same result as running them every step — frozen
-            blocks are in eval mode and never change — but each step runs only the trainable tail (≈ 15× faster
-            at ``last5`` on the CPU).
+            blocks are in eval mode and never change — but each step runs only the trainable tail (at ``last5``,
+            128 px, 2-core CPU: 3 200 instead of 102 training images/s, after a one-off pass at ≈ 100 images/s).
     """
 
     epochs: int = 30

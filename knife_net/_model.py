@@ -194,7 +194,7 @@ class KnifeNet(nn.Module):
         With ``start > 0``, ``x`` is the output of ``features[start - 1]`` (what training caches for a frozen
         prefix, :attr:`frozen_blocks`) and only ``features[start:]`` and the head run.
         """
-        f = self.features[start:](x) if start < len(self.features) else x
+        f = self.features(x) if start == 0 else self.features[start:](x)  # no per-call slice on the runtime path
         f = torch.flatten(nn.functional.adaptive_avg_pool2d(f, 1), 1)
         return self.head(f)
 

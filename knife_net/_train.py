@@ -123,6 +123,11 @@ class TrainConfig(Config):
     recalibrate_bn: int = 0
     cache_frozen_gb: float = 4.0
 
+    @property
+    def augments_on_device(self) -> bool:
+        """Whether any of the on-device photometric augmentations is on."""
+        return self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0
+
     def validate(self) -> None:
         super().validate()
         check(
@@ -372,7 +377,7 @@ def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]
 
 def _augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
     """Photometric jitter on a normalized batch (in [0, 1] pixel units via the ImageNet std)."""
-    if cfg.aug_brightness == 0 and cfg.aug_contrast == 0 and cfg.aug_noise == 0:
+    if not cfg.augments_on_device:
         return x
     from ._preprocess import IMAGENET_MEAN, IMAGENET_STD
 
@@ -426,7 +431,7 @@ def _cache_start(
     start = model.frozen_blocks
     if start == 0 or cfg.cache_frozen_gb <= 0:
         return 0
-    if cfg.aug_brightness > 0 or cfg.aug_contrast > 0 or cfg.aug_noise > 0:
+    if cfg.augments_on_device:
         log.info("on-device augmentation is on: the frozen blocks run every step (no feature cache)")
         return 0
     one = _frozen_features(model, x_tr[:1], start, 1, amp, fmt)
@@ -512,7 +517,8 @@ def train(
     log.info(
         "model: %d parameters, %d trainable (trainable=%r)", counts["total"], counts["trainable"], cfg.model.trainable
     )
-    start, cache_s = _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt), 0.0
+    start = _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt)
+    cache_s = 0.0
     if start:
         tc = time.perf_counter()
         # training-batch chunks: the step at this size fits, and on the CPU 1024-image chunks ran at half the rate

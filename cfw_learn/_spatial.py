@@ -126,12 +126,16 @@ def matrix_to_rpy(R) -> torch.Tensor:
 
 
 @_numpy_io
-def quat_to_matrix(q) -> torch.Tensor:
-    """Rotation ``(..., 3, 3)`` from quaternion ``[qx, qy, qz, qw]`` (normalized first)."""
+def quat_to_matrix(q, *, check: bool = True) -> torch.Tensor:
+    """Rotation ``(..., 3, 3)`` from quaternion ``[qx, qy, qz, qw]`` (normalized first).
+
+    ``check=False`` skips the zero-quaternion test, which reads the tensor back to the host: for unit quaternions
+    that a simulator keeps on the GPU, inside a stepping loop.
+    """
     q = as_tensor(q, "q")
     _check_last(q, (4,), "q")
     n = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-    if bool((n < 1e-12).any()):
+    if check and bool((n < 1e-12).any()):
         raise ValueError("q contains a zero quaternion; expected unit quaternions [qx, qy, qz, qw]")
     x, y, z, w = (q / n).unbind(-1)
     rows = [

@@ -32,7 +32,7 @@ import math
 import numpy as np
 import torch
 
-from cfw_learn import Device, RobotModel, warp_module
+from cfw_learn import Device, RobotModel, quat_to_matrix, warp_module
 
 from ._config import ContactEnvConfig
 
@@ -115,7 +115,10 @@ class MujocoPlant:
         self._warm = t(self.d.qacc_warmstart)
         self._nefc, self._efc_type, self._efc_force = t(self.d.nefc), t(self.d.efc.type), t(self.d.efc.force)
         self._tcp_site = self.mjm.site("tcp").id
-        self._site_xmat = t(self.d.site_xmat)
+        # tcp axes = body orientation (xquat, order w, x, y, z; MuJoCo Warp >= 4.1 keeps no site_xmat) · site frame
+        self._xquat, self._tcp_body = t(self.d.xquat), int(self.mjm.site_bodyid[self._tcp_site])
+        R_site = quat_to_matrix(self.mjm.site_quat[self._tcp_site][[1, 2, 3, 0]].astype(np.float64))
+        self._R_site = torch.as_tensor(R_site, dtype=torch.float64, device=device.torch)
         self._rows = torch.arange(self._efc_force.shape[1], device=device.torch)
         self._contact_type = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
         dt = self.qpos.dtype
@@ -202,7 +205,8 @@ class MujocoPlant:
     def _wrench(self) -> torch.Tensor:
         if self.cfg.mujoco.sensor == "contact":
             # The plate pushes the tool along +z_world at the contact point below the tcp (no moment about it).
-            R = self._site_xmat[:, self._tcp_site].to(torch.float64).reshape(-1, 3, 3)  # tcp axes in world
+            q = self._xquat[:, self._tcp_body].to(torch.float64)[:, [1, 2, 3, 0]]
+            R = quat_to_matrix(q, check=False) @ self._R_site  # tcp axes in world
             f_world = torch.zeros(self.B, 3, dtype=torch.float64, device=R.device)
             f_world[:, 2] = self.contact_normal_force()
             f_tool = (R.mT @ f_world[..., None])[..., 0]

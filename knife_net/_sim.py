@@ -41,7 +41,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from cfw_learn import Config, axis_angle_to_matrix, resolve_device, warp_module
+from cfw_learn import Config, axis_angle_to_matrix, quat_to_matrix, resolve_device, warp_module
 
 log = logging.getLogger(__name__)
 
@@ -524,9 +524,10 @@ class KnifeSim:
     def ground_truth(self) -> np.ndarray:
         """``(B, 3)`` labels ``[dx_mm, dz_mm, dphi_deg]`` of the tip point of the mid-surface centreline."""
         xpos = self.d.xpos.numpy()[:, self.tip_body]
-        xmat = self.d.xmat.numpy()[:, self.tip_body].reshape(self.nworld, 3, 3)
+        # body orientation from xquat (MuJoCo order w, x, y, z): MuJoCo Warp >= 4.1 keeps no xmat
+        R = quat_to_matrix(self.d.xquat.numpy()[:, self.tip_body][:, [1, 2, 3, 0]].astype(np.float64))
         L = self.knife.length_mm
-        dphi = np.degrees(np.arctan2(xmat[:, 2, 0], xmat[:, 0, 0]))
+        dphi = np.degrees(np.arctan2(R[:, 2, 0], R[:, 0, 0]))
         return np.stack([L - xpos[:, 0] * 1e3, xpos[:, 2] * 1e3, dphi], axis=1)
 
     def centreline_mm(self) -> np.ndarray:

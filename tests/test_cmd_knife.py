@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -88,6 +89,12 @@ def test_eval_keys_match_a_numpy_reference_and_report_writes_results(runs, tmp_p
     err = np.abs(pred - np.asarray(ds.labels))
     np.testing.assert_allclose([m["mae_dx_mm"], m["mae_dz_mm"], m["mae_dphi_deg"]], err.mean(0), rtol=1e-5)
     assert (tmp_path / "ev" / "pred_vs_true.png").read_bytes()[:8] == PNG
+    with open(tmp_path / "ev" / "predictions.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["id"] for r in rows] == list(ds.ids)
+    got = np.array([[float(r[f"pred_{k}"]) for k in ("dx_mm", "dz_mm", "dphi_deg")] for r in rows])
+    np.testing.assert_allclose(got, pred, rtol=1e-5, atol=1e-5)  # 6 significant digits in the file
+    assert (tmp_path / "ev" / "predictions_ood.csv").is_file()
     md = tmp_path / "RESULTS.md"
     md.write_text("# Results\n\n## Other\n\ntext\n")
     _run("knife", "report", "--set", f"eval={tmp_path / 'ev' / 'metrics.json'}", "--set", f"results_md={md}",

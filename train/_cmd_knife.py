@@ -6,7 +6,8 @@
 - ``pretrain``: every layer on a source set. ``train``: the thesis's frozen recipe (last five layers) from a
   pretrained checkpoint (``--pretrained``), or from scratch; ``--samples 100 300 1000 3000`` runs the
   MAE-vs-target-samples study (transfer vs scratch) with a table and PNG.
-- ``eval``: the issue's metric keys on a split (and optionally on an OOD set), predicted-vs-true PNGs.
+- ``eval``: the issue's metric keys on a split (and optionally on an OOD set), predicted-vs-true PNGs, per-frame
+  ``predictions.csv`` (joinable with the dataset's labels.csv and its generation parameters by id).
 - ``bench``: runtime (CPU batch 1 with preprocessing; CUDA batch 1 and batched) and simulator throughput.
 - ``report``: renders the results tables from those runs' ``metrics.json`` into ``docs/RESULTS.md``.
 """
@@ -353,7 +354,7 @@ def _eval_args(p) -> None:
     p.add_argument("--ood", dest="cfg_ood", default=None, metavar="DIR", help="out-of-distribution dataset folder")
 
 
-@command("knife eval", "MAE/p95/R² of a checkpoint on a split (and an OOD set), predicted-vs-true PNG",
+@command("knife eval", "MAE/p95/R² of a checkpoint on a split (and an OOD set), predicted-vs-true PNG, predictions.csv",
          KnifeEvalConfig, add_arguments=_eval_args)  # fmt: skip
 def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
     """Metrics with the issue's keys; ``ood`` nested when an OOD set is given."""
@@ -367,8 +368,10 @@ def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
         ds = kn.load_dataset(root, split=split)
         pred = kn.predict(model, ds, str(ctx.device), batch_size=cfg.batch_size)
         m = kn.metrics_from_predictions(pred, ds.labels, model.label_ranges)
-        kn.plot_pred_vs_true(pred, ds.labels, ctx.path(f"pred_vs_true{'_' + name if name else ''}.png"),
+        suffix = "_" + name if name else ""
+        kn.plot_pred_vs_true(pred, ds.labels, ctx.path(f"pred_vs_true{suffix}.png"),
                              title=f"{Path(root).name} ({split or 'all'})")  # fmt: skip
+        atomic_write_text(ctx.path(f"predictions{suffix}.csv"), _predictions_csv(ds.ids, ds.labels, pred))
         m["dataset"] = str(root)
         if name:
             out[name] = m
@@ -377,6 +380,13 @@ def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
     if cfg.ood:
         out["ood_ratio"] = {k: out["ood"][k] / out[k] for k in ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")}
     return out
+
+
+def _predictions_csv(ids, labels: np.ndarray, pred: np.ndarray) -> str:
+    """Per-frame truth and prediction, joinable with the dataset's labels.csv (and its generation parameters) by id."""
+    rows = ["id,dx_mm,dz_mm,dphi_deg,pred_dx_mm,pred_dz_mm,pred_dphi_deg"]
+    rows += [f"{i}," + ",".join(f"{v:.6g}" for v in (*t, *p)) for i, t, p in zip(ids, labels, pred, strict=True)]
+    return "\n".join(rows) + "\n"
 
 
 # ---------------------------------------------------------------------------------------------- report

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -110,9 +111,15 @@ def _from_dict(cls, data: dict[str, Any], where: str):
     return dataclasses.replace(defaults, **kwargs)
 
 
+# YAML 1.1 (PyYAML) reads ``1e-3`` and ``2E5`` as strings (it wants ``1.0e-3``); a float field takes them as numbers.
+_FLOAT_LITERAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
 def _coerce(value: Any, hint: Any, name: str) -> Any:
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
+    if hint is float and isinstance(value, str) and _FLOAT_LITERAL.fullmatch(value.strip()):
+        return float(value)
     if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
     if hint is int and isinstance(value, float) and value.is_integer():

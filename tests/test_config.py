@@ -34,6 +34,18 @@ def test_override_and_roundtrip(tmp_path):
         assert Outer.load(path) == cfg
 
 
+def test_scientific_notation_reaches_float_fields(tmp_path):
+    """PyYAML leaves ``2e-3`` a string (YAML 1.1); float fields, in overrides and files, take it as a number."""
+    cfg = Outer().override(["inner.gain=2e-3", "inner.axes=[1e3, -2.5E-1, 3]"])
+    assert cfg.inner.gain == 0.002 and cfg.inner.axes == (1000.0, -0.25, 3.0)
+    (tmp_path / "c.yaml").write_text("inner:\n  gain: 1E5\n")
+    assert Outer.load(tmp_path / "c.yaml").inner.gain == 1e5
+    with pytest.raises(ValueError, match="Outer.steps must be int"):
+        Outer().override(["steps=1e3"])  # an int field still wants an int
+    with pytest.raises(ValueError, match="Inner.gain must be float"):
+        Outer().override(["inner.gain=e5"])
+
+
 def test_partial_file_keeps_defaults(tmp_path):
     (tmp_path / "c.yaml").write_text("inner:\n  gain: 3\n")
     cfg = Outer.load(tmp_path / "c.yaml")

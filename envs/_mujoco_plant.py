@@ -205,7 +205,7 @@ class MujocoPlant:
     def _wrench(self) -> torch.Tensor:
         if self.cfg.mujoco.sensor == "contact":
             # The plate pushes the tool along +z_world at the contact point below the tcp (no moment about it).
-            q = self._xquat[:, self._tcp_body].to(torch.float64)[:, [1, 2, 3, 0]]
+            q = self._xquat[:, self._tcp_body].to(torch.float64).roll(-1, -1)  # w,x,y,z → x,y,z,w on the device
             R = quat_to_matrix(q, check=False) @ self._R_site  # tcp axes in world
             f_world = torch.zeros(self.B, 3, dtype=torch.float64, device=R.device)
             f_world[:, 2] = self.contact_normal_force()

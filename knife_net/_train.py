@@ -2,7 +2,8 @@
 
 The whole preprocessed dataset is loaded once as uint8 ``(N, S, S, 3)`` onto the training device (≈ 49 kB an
 image at S = 128: 50 000 images ≈ 2.5 GB) and batched there by random permutation — no DataLoader workers,
-no host↔device copies per step. On CUDA the step runs in bf16 autocast with channels_last tensors.
+no host↔device copies per step. Tensors are channels_last (on the 2-core CPU 1.5× faster training and 1.6× faster
+inference than NCHW, measured on MobileNetV2 at 128 px); on CUDA the step runs in bf16 autocast.
 
 ``evaluate`` returns the JSON metrics of ``cfw knife eval``::
 
@@ -76,7 +77,7 @@ class TrainConfig(Config):
         seed: seeds torch, NumPy and Python (initialization, subsampling, batch order).
         device: ``auto | cpu | cuda | cuda:N`` (see ``cfw_learn.resolve_device``).
         amp: bf16 autocast on CUDA (ignored on the CPU).
-        channels_last: channels_last memory format on CUDA.
+        channels_last: channels_last memory format (CPU and CUDA).
         num_workers: threads that decode and preprocess the PNGs when the set is loaded.
         model: architecture and trainable set (``model.trainable``: last5 | head | all | N).
         weights: ``none`` | ``imagenet`` | path to a state dict or a knife checkpoint (transfer).
@@ -87,7 +88,8 @@ class TrainConfig(Config):
         aug_contrast: max ± relative contrast change on device (0 = off).
         aug_noise: std of additive Gaussian pixel noise on device, [0, 1] units (0 = off).
         grad_clip: max gradient norm (0 = off).
-        eval_batch_size: images per evaluation batch.
+        eval_batch_size: images per evaluation batch (0 = auto: 1024 on CUDA, 128 on the CPU, where 1024-image
+            batches ran 1.4× slower).
         recalibrate_bn: before each evaluation, re-estimate the running statistics of the *trainable* BatchNorm
             layers as the exact average over this many training batches (0 = off; frozen BatchNorm is never
             touched). Helps short runs, where momentum-averaged statistics lag the weights.
@@ -119,7 +121,7 @@ class TrainConfig(Config):
     aug_contrast: float = 0.0
     aug_noise: float = 0.0
     grad_clip: float = 0.0
-    eval_batch_size: int = 1024
+    eval_batch_size: int = 0
     recalibrate_bn: int = 0
     cache_frozen_gb: float = 4.0
 
@@ -136,9 +138,11 @@ class TrainConfig(Config):
             self.recalibrate_bn,
             "an int >= 0 (batches; 0 = off)",
         )
-        for name in ("epochs", "batch_size", "eval_every", "num_workers", "eval_batch_size"):
+        for name in ("epochs", "batch_size", "eval_every", "num_workers"):
             v = getattr(self, name)
             check(isinstance(v, int) and v >= 1, name, v, "an int >= 1")
+        v = self.eval_batch_size
+        check(isinstance(v, int) and v >= 0, "eval_batch_size", v, "an int >= 0 (0 = auto)")
         check_positive("lr", self.lr)
         nonneg = ("weight_decay", "warmup_epochs", "aug_brightness", "aug_contrast", "aug_noise", "grad_clip")
         for name in (*nonneg, "cache_frozen_gb"):
@@ -192,6 +196,13 @@ def _model_input(x: torch.Tensor, start: int, fmt: torch.memory_format) -> torch
     return (normalize_uint8(x) if start == 0 else x).contiguous(memory_format=fmt)
 
 
+def auto_batch_size(batch_size: int | None, device: torch.device) -> int:
+    """``batch_size``, or for ``None``/0 the evaluation batch that ran fastest: 1024 on CUDA, 128 on the CPU."""
+    if batch_size:
+        return int(batch_size)
+    return 1024 if device.type == "cuda" else 128
+
+
 @torch.no_grad()
 def _predict_tensor(
     model: nn.Module, x: torch.Tensor, batch_size: int, amp: bool, channels_last: bool, start: int = 0
@@ -204,6 +215,7 @@ def _predict_tensor(
     model.eval()
     dev = x.device
     fmt = torch.channels_last if channels_last else torch.contiguous_format
+    batch_size = auto_batch_size(batch_size, dev)
     outs = []
     for i in range(0, len(x), batch_size):
         xb = _model_input(x[i : i + batch_size], start, fmt)
@@ -233,11 +245,13 @@ def predict(
     model: KnifeNet,
     ds: KnifeDataset,
     device: str | None = "auto",
-    batch_size: int = 1024,
+    batch_size: int | None = None,
     amp: bool = False,
     num_workers: int | None = None,
 ) -> np.ndarray:
     """Physical predictions ``(N, 3)`` (mm, mm, deg) of ``model`` on every frame of ``ds``.
+
+    ``batch_size`` None/0: see :func:`auto_batch_size`. Runs channels_last.
 
     Uses the model's own preprocessing and label ranges when it carries them (a loaded checkpoint).
     """
@@ -246,8 +260,8 @@ def predict(
         ds = ds.with_preprocess(model.preprocess)
     scaler = LabelScaler(model.label_ranges or ds.label_ranges)
     x = torch.from_numpy(ds.load_uint8(num_workers)).to(dev)
-    model = model.to(dev)
-    y = _predict_tensor(model, x, batch_size, amp, dev.type == "cuda")
+    model = model.to(dev, memory_format=torch.channels_last)
+    y = _predict_tensor(model, x, batch_size, amp, True)
     return scaler.denormalize(y.double().cpu().numpy())
 
 
@@ -255,7 +269,7 @@ def evaluate(
     model: KnifeNet,
     ds: KnifeDataset,
     device: str | None = "auto",
-    batch_size: int = 1024,
+    batch_size: int | None = None,
     amp: bool = False,
     num_workers: int | None = None,
 ) -> dict[str, Any]:
@@ -478,7 +492,7 @@ def train(
     seed_everything(cfg.seed)
     dev = resolve_device(cfg.device).torch
     cuda = dev.type == "cuda"
-    amp, cl = cfg.amp and cuda, cfg.channels_last and cuda
+    amp, cl = cfg.amp and cuda, cfg.channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
 
     train_ds = _subsample(train_ds, cfg.max_train_samples, cfg.seed)

@@ -332,20 +332,22 @@ class KnifeEvalConfig(Config):
         data: dataset folder; ``split`` of it is evaluated.
         split: split name (``test``; ``all`` for every frame).
         ood: optional out-of-distribution dataset folder (every frame evaluated).
-        batch_size: evaluation batch.
+        batch_size: evaluation batch (0 = auto: 1024 on CUDA, 128 on the CPU).
     """
 
     checkpoint: str = ""
     data: str = ""
     split: str = "test"
     ood: str = ""
-    batch_size: int = 1024
+    batch_size: int = 0
 
     def validate(self) -> None:
         super().validate()
         check(Path(self.checkpoint).is_file(), "checkpoint", self.checkpoint, "an existing checkpoint file")
         check(Path(self.data, "meta.json").is_file(), "data", self.data, "a dataset folder")
         check(self.ood == "" or Path(self.ood, "meta.json").is_file(), "ood", self.ood, "a dataset folder or ''")
+        check(isinstance(self.batch_size, int) and self.batch_size >= 0, "batch_size", self.batch_size,
+              "an int >= 0 (0 = auto)")  # fmt: skip
 
 
 def _eval_args(p) -> None:

@@ -36,12 +36,16 @@ class PreprocessParams(Config):
         input_size: side of the square network input in pixels.
         contrast: gain ``alpha`` of ``cv2.convertScaleAbs`` (1 = unchanged).
         brightness: offset ``beta`` in 8-bit levels (0 = unchanged).
+        blur_sigma_px: Gaussian low-pass of the resized network input, sigma in input pixels (0 = off). A
+            fixed pre-blur makes the model see every image at least this blurred, so a camera that is more
+            out of focus than any training image moves the input less (a robustness knob, paid for in detail).
     """
 
     roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
     input_size: int = 128
     contrast: float = 1.0
     brightness: float = 0.0
+    blur_sigma_px: float = 0.0
 
     def validate(self) -> None:
         super().validate()
@@ -54,6 +58,8 @@ class PreprocessParams(Config):
             raise ValueError(f"contrast={self.contrast!r}: expected a finite value > 0")
         if not (np.isfinite(self.brightness) and abs(self.brightness) <= 255):
             raise ValueError(f"brightness={self.brightness!r}: expected a finite value in [-255, 255]")
+        if not (np.isfinite(self.blur_sigma_px) and 0 <= self.blur_sigma_px <= 16):
+            raise ValueError(f"blur_sigma_px={self.blur_sigma_px!r}: expected a finite value in [0, 16] (input px)")
 
     def roi_pixels(self, width: int, height: int) -> tuple[int, int, int, int]:
         """The ROI as integer pixel bounds ``(x0, y0, x1, y1)`` of a ``width × height`` image."""
@@ -69,7 +75,7 @@ def _check_image(img: np.ndarray) -> None:
 
 
 def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
-    """One RGB uint8 ``(H, W, 3)`` image → crop → brightness/contrast → resize: uint8 ``(S, S, 3)``, not normalized."""
+    """One RGB uint8 ``(H, W, 3)`` image → crop → brightness/contrast → resize → low-pass: uint8 ``(S, S, 3)``."""
     _check_image(img)
     h, w = img.shape[:2]
     x0, y0, x1, y1 = params.roi_pixels(w, h)
@@ -78,7 +84,10 @@ def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
         crop = cv2.convertScaleAbs(crop, alpha=float(params.contrast), beta=float(params.brightness))
     s = params.input_size
     interp = cv2.INTER_AREA if crop.shape[0] >= s and crop.shape[1] >= s else cv2.INTER_LINEAR
-    return cv2.resize(crop, (s, s), interpolation=interp)
+    small = cv2.resize(crop, (s, s), interpolation=interp)
+    if params.blur_sigma_px > 0:
+        small = cv2.GaussianBlur(small, (0, 0), float(params.blur_sigma_px), borderType=cv2.BORDER_REFLECT_101)
+    return small
 
 
 def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray | None = None) -> np.ndarray:

@@ -27,7 +27,7 @@ from knife_net import (
 )
 
 RANGES = {"dx_mm": [0.0, 20.0], "dz_mm": [-2.0, 30.0], "dphi_deg": [0.0, 45.0]}
-PRE = PreprocessParams(roi=(0.1, 0.05, 0.95, 0.9), input_size=64, contrast=1.2, brightness=-10.0)
+PRE = PreprocessParams(roi=(0.1, 0.05, 0.95, 0.9), input_size=64, contrast=1.2, brightness=-10.0, blur_sigma_px=0.7)
 ATOL = 1e-5  # normalized label space
 
 

@@ -186,6 +186,9 @@ class KnifeTrainConfig(Config):
             training frames (empty = one run on all frames).
         study_steps: optimizer steps per study run (epochs follow from n and the batch size).
         input_size: network input side in pixels (0 = the dataset's ``preprocess.input_size``).
+        blur_sigma_px: fixed Gaussian low-pass of the network input in input pixels (``PreprocessParams.
+            blur_sigma_px``; negative, the default = the dataset's). Stored in the checkpoint, so the runtime and
+            ``cfw knife eval`` filter the same way.
         train: the training config (knife_net.TrainConfig).
         quick: tiny smoke profile (2 epochs, 64 px input).
     """
@@ -195,6 +198,7 @@ class KnifeTrainConfig(Config):
     samples: tuple[int, ...] = ()
     study_steps: int = 600
     input_size: int = 0
+    blur_sigma_px: float = -1.0
     train: Any = None
     quick: bool = False
 
@@ -209,6 +213,8 @@ class KnifeTrainConfig(Config):
         check(all(int(n) >= 1 for n in self.samples), "samples", self.samples, "ints >= 1")
         check(self.study_steps >= 1, "study_steps", self.study_steps, "an int >= 1")
         check(self.input_size == 0 or 32 <= self.input_size <= 1024, "input_size", self.input_size, "0 or 32..1024")
+        check(math.isfinite(self.blur_sigma_px) and self.blur_sigma_px <= 16, "blur_sigma_px", self.blur_sigma_px,
+              "a number <= 16 (input pixels; negative = the dataset's)")  # fmt: skip
 
 
 def _train_args(p) -> None:
@@ -230,8 +236,11 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     kn = _knife()
     pre = None
     size = 64 if cfg.quick else cfg.input_size
-    if size:
-        pre = kn.PreprocessParams.from_dict({**kn.read_meta(cfg.data).get("preprocess", {}), "input_size": size})
+    over: dict[str, Any] = {"input_size": size} if size else {}
+    if cfg.blur_sigma_px >= 0:
+        over["blur_sigma_px"] = cfg.blur_sigma_px
+    if over:
+        pre = kn.PreprocessParams.from_dict({**kn.read_meta(cfg.data).get("preprocess", {}), **over})
     ds = kn.load_dataset(cfg.data, preprocess=pre)
     names = np.asarray(ds.splits)
     out = []

@@ -1,0 +1,62 @@
+"""knife_net preprocessing (crop → brightness/contrast → resize → low-pass) against NumPy/SciPy references.
+
+References: the crop is array slicing of the ROI fractions, brightness/contrast is ``clip(round(a·x + b))``,
+an integer-factor area resize is the block mean, the low-pass is ``scipy.ndimage.gaussian_filter`` (mirror
+border = OpenCV's BORDER_REFLECT_101, truncated at 3 σ like OpenCV's uint8 kernels). OpenCV works in fixed
+point, so uint8 outputs may differ from the float references by one level (``atol = 1``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.ndimage
+
+from knife_net import PreprocessParams, preprocess_image, preprocess_uint8
+
+
+@pytest.fixture
+def img() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    smooth = scipy.ndimage.gaussian_filter(rng.uniform(0, 255, (120, 160, 3)), (3, 3, 0))  # some structure
+    return np.clip(smooth * 3 - 255, 0, 255).astype(np.uint8)
+
+
+def _reference(img: np.ndarray, roi, size: int, contrast: float, brightness: float, sigma: float) -> np.ndarray:
+    h, w = img.shape[:2]
+    x0, y0, x1, y1 = round(roi[0] * w), round(roi[1] * h), round(roi[2] * w), round(roi[3] * h)
+    crop = img[y0:y1, x0:x1].astype(np.float64)
+    crop = np.clip(np.rint(contrast * crop + brightness), 0, 255)
+    fy, fx = crop.shape[0] // size, crop.shape[1] // size
+    assert fy * size == crop.shape[0] and fx * size == crop.shape[1], "choose an ROI that is an integer multiple"
+    small = np.rint(crop.reshape(size, fy, size, fx, 3).mean(axis=(1, 3)))
+    if sigma > 0:
+        small = np.rint(scipy.ndimage.gaussian_filter(small, (sigma, sigma, 0), mode="mirror", truncate=3.0))
+    return small
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.8, 1.5])
+def test_pipeline_matches_reference(img, sigma):
+    roi = (0.1, 0.1, 0.9, 0.9)  # 128 x 96 px of the 160 x 120 image → a 32 px input is 4 x 3 blocks
+    p = PreprocessParams(roi=roi, input_size=32, contrast=1.3, brightness=-20.0, blur_sigma_px=sigma)
+    out = preprocess_uint8(img, p)
+    ref = _reference(img, roi, 32, 1.3, -20.0, sigma)
+    assert out.shape == (32, 32, 3) and out.dtype == np.uint8
+    assert np.abs(out.astype(np.int64) - ref).max() <= 1
+    # the normalized float path is the same uint8 image, ImageNet-normalized, CHW
+    x = preprocess_image(img, p)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    np.testing.assert_allclose(x, ((out / 255.0 - mean) / std).transpose(2, 0, 1), atol=1e-5)
+
+
+def test_low_pass_removes_detail_and_keeps_mean(img):
+    sharp = preprocess_uint8(img, PreprocessParams(input_size=64)).astype(np.float64)
+    soft = preprocess_uint8(img, PreprocessParams(input_size=64, blur_sigma_px=2.0)).astype(np.float64)
+    assert abs(soft.mean() - sharp.mean()) < 1.0  # a normalized kernel keeps the mean (up to the borders)
+    assert np.abs(np.diff(soft, axis=1)).mean() < 0.5 * np.abs(np.diff(sharp, axis=1)).mean()
+
+
+@pytest.mark.parametrize("bad", [-0.5, float("nan"), 17.0])
+def test_bad_blur_named(bad):
+    with pytest.raises(ValueError, match="blur_sigma_px"):
+        PreprocessParams(blur_sigma_px=bad).validate()

@@ -564,8 +564,9 @@ def train(
     last_val: dict[str, Any] | None = None
     t0 = time.perf_counter()
     t_train = 0.0
-    bar = tqdm(range(1, cfg.epochs + 1), desc="train", disable=not progress)
-    for epoch in bar:
+    # one bar over all steps (a CPU epoch can take most of an hour); the loss shown syncs every 50 steps only
+    bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
+    for epoch in range(1, cfg.epochs + 1):
         model.train()
         te = time.perf_counter()
         perm = torch.randperm(n, device=dev, generator=gen)
@@ -583,6 +584,9 @@ def train(
             opt.step()
             sched.step()
             loss_sum += loss.detach()
+            bar.update(1)
+            if progress and (s + 1) % 50 == 0:
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss_sum) / (s + 1):.2e}")
         train_loss = float(loss_sum) / max(1, steps_per_epoch)
         if cuda:
             torch.cuda.synchronize(dev)
@@ -600,12 +604,15 @@ def train(
             if score < best_score:
                 best_score, best_epoch, best = score, epoch, last_val
                 save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=last_val, **ckpt_meta)
-            bar.set_postfix(loss=f"{train_loss:.2e}", val_pct=f"{score:.2f}")
+            bar.set_postfix(epoch=epoch, loss=f"{train_loss:.2e}", val_pct=f"{score:.2f}")
         else:
-            bar.set_postfix(loss=f"{train_loss:.2e}")
+            bar.set_postfix(epoch=epoch, loss=f"{train_loss:.2e}")
         row["seconds"] = time.perf_counter() - t0
         history.append(row)
         log.info("epoch %d: %s", epoch, {k: v for k, v in row.items() if k != "val"})
+        if epoch < cfg.epochs:  # an interrupted run keeps its latest epoch (the final last.pt follows below)
+            save_checkpoint(out / "last.pt", model, epoch=epoch, metrics=last_val or {}, **ckpt_meta)
+    bar.close()
     if x_va is None:
         recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
     save_checkpoint(out / "last.pt", model, epoch=cfg.epochs, metrics=last_val or {}, **ckpt_meta)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,6 +13,7 @@ import pytest
 import torch
 from test_knife_dataset import write_toy
 
+import knife_net._train as knife_train
 from knife_net import (
     ModelConfig,
     TrainConfig,
@@ -55,12 +57,23 @@ def _mse(model, ds) -> float:
         return float(torch.nn.functional.mse_loss(model.eval()(x), y))
 
 
-def test_two_epochs_lower_loss_and_write_loadable_checkpoint(toy_sets, tmp_path):
+def test_two_epochs_lower_loss_and_write_loadable_checkpoint(toy_sets, tmp_path, monkeypatch, capfd):
     tr, va, _ = toy_sets
     cfg = _cfg(model=ModelConfig(width_mult=0.35, head=(64, 32, 16), trainable="all"), seed=5)
     torch.manual_seed(5)
     untrained = _mse(build_model(cfg.model), tr)  # train() seeds the same way, so this is its initial model
-    res = train(cfg, tr, va, tmp_path / "run", progress=False)
+    saved_epochs = []
+    real_save = knife_train.save_checkpoint
+
+    def spy(path, model, epoch, **kw):
+        saved_epochs.append((Path(path).name, epoch))
+        return real_save(path, model, epoch=epoch, **kw)
+
+    monkeypatch.setattr(knife_train, "save_checkpoint", spy)
+    res = train(cfg, tr, va, tmp_path / "run", progress=True)
+    steps = 2 * (len(tr) // cfg.batch_size)
+    assert f"{steps}/{steps}" in capfd.readouterr().err  # one progress bar over every step
+    assert ("last.pt", 1) in saved_epochs and ("last.pt", 2) in saved_epochs, saved_epochs  # every epoch kept
     for name in ("config.yaml", "metrics.json", "best.pt", "last.pt", "loss.png"):
         assert (tmp_path / "run" / name).is_file(), name
     assert TrainConfig.load(tmp_path / "run" / "config.yaml") == cfg

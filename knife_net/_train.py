@@ -191,6 +191,9 @@ def metrics_from_predictions(
     return out
 
 
+_LOG_EVERY_S = 60.0  # seconds between the training loop's progress log lines
+
+
 def _model_input(x: torch.Tensor, start: int, fmt: torch.memory_format) -> torch.Tensor:
     """A batch for ``model(·, start)``: uint8 ``(B, S, S, 3)`` images normalized, or cached features as they are."""
     return (normalize_uint8(x) if start == 0 else x).contiguous(memory_format=fmt)
@@ -564,8 +567,9 @@ def train(
     last_val: dict[str, Any] | None = None
     t0 = time.perf_counter()
     t_train = 0.0
-    # one bar over all steps (a CPU epoch can take most of an hour); the loss shown syncs every 50 steps only
+    # one bar over all steps (a CPU epoch can take most of an hour); the loss shown syncs every 50 steps
     bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
+    t_log = time.perf_counter()
     for epoch in range(1, cfg.epochs + 1):
         model.train()
         te = time.perf_counter()
@@ -587,6 +591,14 @@ def train(
             bar.update(1)
             if progress and (s + 1) % 50 == 0:
                 bar.set_postfix(epoch=epoch, loss=f"{float(loss_sum) / (s + 1):.2e}")
+            if time.perf_counter() - t_log >= _LOG_EVERY_S:  # for runs without bars (--json, log files)
+                t_log = time.perf_counter()
+                rate = (s + 1) * bs / (t_log - te)
+                log.info(
+                    "epoch %d: step %d/%d, loss %.3e, %.0f images/s, epoch ends in %.0f s",
+                    epoch, s + 1, steps_per_epoch, float(loss_sum) / (s + 1), rate,
+                    (steps_per_epoch - s - 1) * bs / rate,
+                )  # fmt: skip
         train_loss = float(loss_sum) / max(1, steps_per_epoch)
         if cuda:
             torch.cuda.synchronize(dev)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -57,7 +58,7 @@ def _mse(model, ds) -> float:
         return float(torch.nn.functional.mse_loss(model.eval()(x), y))
 
 
-def test_two_epochs_lower_loss_and_write_loadable_checkpoint(toy_sets, tmp_path, monkeypatch, capfd):
+def test_two_epochs_lower_loss_and_write_loadable_checkpoint(toy_sets, tmp_path, monkeypatch, capfd, caplog):
     tr, va, _ = toy_sets
     cfg = _cfg(model=ModelConfig(width_mult=0.35, head=(64, 32, 16), trainable="all"), seed=5)
     torch.manual_seed(5)
@@ -70,9 +71,13 @@ def test_two_epochs_lower_loss_and_write_loadable_checkpoint(toy_sets, tmp_path,
         return real_save(path, model, epoch=epoch, **kw)
 
     monkeypatch.setattr(knife_train, "save_checkpoint", spy)
-    res = train(cfg, tr, va, tmp_path / "run", progress=True)
+    monkeypatch.setattr(knife_train, "_LOG_EVERY_S", 0.0)  # a progress log line after every step
+    with caplog.at_level(logging.INFO, logger=knife_train.log.name):
+        res = train(cfg, tr, va, tmp_path / "run", progress=True)
     steps = 2 * (len(tr) // cfg.batch_size)
     assert f"{steps}/{steps}" in capfd.readouterr().err  # one progress bar over every step
+    per_epoch = steps // 2
+    assert f"epoch 2: step {per_epoch}/{per_epoch}, loss" in caplog.text
     assert ("last.pt", 1) in saved_epochs and ("last.pt", 2) in saved_epochs, saved_epochs  # every epoch kept
     for name in ("config.yaml", "metrics.json", "best.pt", "last.pt", "loss.png"):
         assert (tmp_path / "run" / name).is_file(), name

@@ -8,6 +8,9 @@
 set -u
 OUT=${OUT:-runs/gpu_knife}
 D=${KNIFE_DATA:-/tmp/knife}
+# Fixed low-pass of the network input (input px, stored in each checkpoint): at 128 px, width 1.0, σ 3.5 cut the OOD
+# MAE 2.3-2.5x at an unchanged in-distribution MAE (docs/RESULTS.md, 2026-12-18). KNIFE_BLUR=0 trains without it.
+BLUR="--set blur_sigma_px=${KNIFE_BLUR:-3.5}"
 mkdir -p "$OUT" "$D"
 export PYTHONUNBUFFERED=1
 steps=${*:-data pretrain train eval train_all eval_all study bench}
@@ -25,26 +28,26 @@ for s in $steps; do
         --set frames_per_state=2 --set 'fractions=[0.95,0.05,0.0]' --set seed=3 --json > "$OUT/ds_source.json" 2> "$OUT/ds_source.log"
       tail -2 "$OUT"/ds_*.log ;;
     pretrain)
-      cfw knife pretrain --device cuda --data "$D/source" --out "$D/pretrain" --set train.epochs=8 \
+      cfw knife pretrain --device cuda --data "$D/source" --out "$D/pretrain" --set train.epochs=8 $BLUR \
         --json > "$OUT/pretrain.json" 2> "$OUT/pretrain.log"; tail -3 "$OUT/pretrain.log"
       cp "$D/pretrain/loss.png" "$OUT/pretrain_loss.png" 2>/dev/null ;;
     train)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train" \
-        --set train.epochs=30 --json > "$OUT/train.json" 2> "$OUT/train.log"; tail -3 "$OUT/train.log"
+        --set train.epochs=30 $BLUR --json > "$OUT/train.json" 2> "$OUT/train.log"; tail -3 "$OUT/train.log"
       cp "$D/train/best.pt" "$OUT/knife_target_best.pt"; cp "$D/train/loss.png" "$OUT/train_loss.png" 2>/dev/null ;;
     eval)
       cfw knife eval --device cuda --checkpoint "$D/train/best.pt" --data "$D/target" --ood "$D/ood" --out "$OUT/eval" \
         --json > "$OUT/eval.json" 2> "$OUT/eval.log"; tail -3 "$OUT/eval.log" ;;
     train_all)  # the same transfer, every layer trainable (not the thesis's frozen recipe)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train_all" \
-        --set train.epochs=15 --set train.model.trainable=all --json > "$OUT/train_all.json" 2> "$OUT/train_all.log"
+        --set train.epochs=15 --set train.model.trainable=all $BLUR --json > "$OUT/train_all.json" 2> "$OUT/train_all.log"
       tail -3 "$OUT/train_all.log"; cp "$D/train_all/loss.png" "$OUT/train_all_loss.png" 2>/dev/null ;;
     eval_all)
       cfw knife eval --device cuda --checkpoint "$D/train_all/best.pt" --data "$D/target" --ood "$D/ood" \
         --out "$OUT/eval_all" --json > "$OUT/eval_all.json" 2> "$OUT/eval_all.log"; tail -3 "$OUT/eval_all.log" ;;
     study)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --samples 100 300 1000 3000 \
-        --out "$D/study" --json > "$OUT/study.json" 2> "$OUT/study.log"; tail -3 "$OUT/study.log"
+        $BLUR --out "$D/study" --json > "$OUT/study.json" 2> "$OUT/study.log"; tail -3 "$OUT/study.log"
       mkdir -p "$OUT/study"; cp "$D"/study/*.json "$D"/study/*.md "$D"/study/*.png "$OUT/study/" 2>/dev/null ;;
     bench)
       cfw knife bench --device cuda --checkpoint "$D/train/best.pt" --set cpu=false --out "$OUT/bench" \

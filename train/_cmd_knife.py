@@ -185,10 +185,11 @@ class KnifeTrainConfig(Config):
         samples: the MAE-vs-target-samples study: for each n, a transfer run and a from-scratch run on n
             training frames (empty = one run on all frames).
         study_steps: optimizer steps per study run (epochs follow from n and the batch size).
-        input_size: network input side in pixels (0 = the dataset's ``preprocess.input_size``).
+        input_size: network input side in pixels (0 = the ``pretrained`` checkpoint's, else the dataset's
+            ``preprocess.input_size``).
         blur_sigma_px: fixed Gaussian low-pass of the network input in input pixels (``PreprocessParams.
-            blur_sigma_px``; negative, the default = the dataset's). Stored in the checkpoint, so the runtime and
-            ``cfw knife eval`` filter the same way.
+            blur_sigma_px``; negative, the default = the ``pretrained`` checkpoint's, else the dataset's). Stored in
+            the checkpoint, so the runtime and ``cfw knife eval`` filter the same way.
         train: the training config (knife_net.TrainConfig).
         quick: tiny smoke profile (2 epochs, 64 px input).
     """
@@ -235,8 +236,13 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     """The dataset's ``splits``, validated and read once (labels, PNG headers) and then divided by split."""
     kn = _knife()
     pre = None
+    over: dict[str, Any] = {}
+    if cfg.pretrained:  # a transfer keeps the pretrained network's input size and low-pass (the crop stays the data's)
+        ck_pre = kn.load_checkpoint(cfg.pretrained)[1].get("preprocess") or {}
+        over.update({k: ck_pre[k] for k in ("input_size", "blur_sigma_px") if k in ck_pre})
     size = 64 if cfg.quick else cfg.input_size
-    over: dict[str, Any] = {"input_size": size} if size else {}
+    if size:
+        over["input_size"] = size
     if cfg.blur_sigma_px >= 0:
         over["blur_sigma_px"] = cfg.blur_sigma_px
     if over:

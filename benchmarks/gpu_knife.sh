@@ -20,10 +20,12 @@ for s in $steps; do
   echo "=== $s $(date +%T)"
   case $s in
     data)
-      cfw knife make-dataset --device cuda --out "$D/target" --set n_states=16000 --set frames_per_state=2 \
-        --set 'fractions=[0.7,0.05,0.25]' --set seed=1 --json > "$OUT/ds_target.json" 2> "$OUT/ds_target.log"
-      cfw knife make-dataset --device cuda --out "$D/ood" --set profile=ood --set split=ood --set n_states=1500 \
-        --set seed=2 --json > "$OUT/ds_ood.json" 2> "$OUT/ds_ood.log"
+      # 103 200 train / 2 400 val / 14 400 test frames: on the CPU the whole-network runs were data-limited at
+      # 22 400 and 67 200 train frames (docs/RESULTS.md); seed 6 is the CPU runs' set, so the numbers compare.
+      cfw knife make-dataset --device cuda --out "$D/target" --set n_states=60000 --set frames_per_state=2 \
+        --set 'fractions=[0.86,0.02,0.12]' --set seed=6 --json > "$OUT/ds_target.json" 2> "$OUT/ds_target.log"
+      cfw knife make-dataset --device cuda --out "$D/ood" --set profile=ood --set split=ood --set n_states=1000 \
+        --set frames_per_state=2 --set seed=2 --json > "$OUT/ds_ood.json" 2> "$OUT/ds_ood.log"
       cfw knife make-dataset --device cuda --out "$D/source" --set source_knives=16 --set n_states=1200 \
         --set frames_per_state=2 --set 'fractions=[0.95,0.05,0.0]' --set seed=3 --json > "$OUT/ds_source.json" 2> "$OUT/ds_source.log"
       tail -2 "$OUT"/ds_*.log ;;
@@ -40,7 +42,7 @@ for s in $steps; do
         --json > "$OUT/eval.json" 2> "$OUT/eval.log"; tail -3 "$OUT/eval.log" ;;
     train_all)  # the same transfer, every layer trainable (not the thesis's frozen recipe)
       cfw knife train --device cuda --data "$D/target" --pretrained "$D/pretrain/best.pt" --out "$D/train_all" \
-        --set train.epochs=15 --set train.model.trainable=all $BLUR --json > "$OUT/train_all.json" 2> "$OUT/train_all.log"
+        --set train.epochs=12 --set train.model.trainable=all $BLUR --json > "$OUT/train_all.json" 2> "$OUT/train_all.log"
       tail -3 "$OUT/train_all.log"; cp "$D/train_all/loss.png" "$OUT/train_all_loss.png" 2>/dev/null ;;
     eval_all)
       cfw knife eval --device cuda --checkpoint "$D/train_all/best.pt" --data "$D/target" --ood "$D/ood" \

@@ -51,10 +51,23 @@ def _warp():
     return wp
 
 
+def _warp_cuda_count() -> int | None:
+    """CUDA devices Warp sees; ``None`` where Warp is not installed (torch-only use, e.g. knife inference)."""
+    try:
+        return _warp().get_cuda_device_count()
+    except ImportError:
+        return None
+
+
 def cuda_device_count() -> int:
-    """Number of CUDA devices usable by *both* Warp and torch (0 on a CPU-only machine)."""
-    wp = _warp()
-    return min(wp.get_cuda_device_count(), torch.cuda.device_count() if torch.cuda.is_available() else 0)
+    """Number of CUDA devices usable by *both* Warp and torch (0 on a CPU-only machine).
+
+    Where Warp is not installed, the torch count: torch-only code (the knife estimator) still runs there, and
+    the Warp code paths fail at their own ``import warp`` with an ImportError that names the package.
+    """
+    n_torch = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    n_warp = _warp_cuda_count()
+    return n_torch if n_warp is None else min(n_warp, n_torch)
 
 
 def resolve_device(spec: str | Device | None = None) -> Device:
@@ -96,9 +109,10 @@ def resolve_device(spec: str | Device | None = None) -> Device:
         return Device("cpu", torch.device("cpu"))
     i = int(index) if index is not None else 0
     if i >= n:
+        n_warp = _warp_cuda_count()
         raise ValueError(
             f"device {spec!r} (from {source}) requested, but this machine has {n} usable CUDA device(s) "
-            f"(Warp sees {_warp().get_cuda_device_count()}, torch sees "
+            f"(Warp {'is not installed' if n_warp is None else f'sees {n_warp}'}, torch sees "
             f"{torch.cuda.device_count() if torch.cuda.is_available() else 0}); use --device cpu or auto"
         )
     return Device(f"cuda:{i}", torch.device("cuda", i))

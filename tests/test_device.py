@@ -59,3 +59,23 @@ def test_bad_specs(spec):
 def test_device_passthrough():
     d = resolve_device("cpu")
     assert resolve_device(d) is d
+
+
+def test_without_warp_counts_torch_devices(monkeypatch):
+    """Torch-only use (knife inference on a machine without Warp): the torch count, and a clear error."""
+    import sys
+
+    from cfw_learn import _device
+
+    monkeypatch.setitem(sys.modules, "warp", None)  # `import warp` raises ImportError
+    _device._warp.cache_clear()
+    try:
+        n_torch = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        assert cuda_device_count() == n_torch
+        assert resolve_device("cpu").warp == "cpu"
+        with pytest.raises(ValueError, match=rf"cuda:{n_torch}'.*Warp is not installed, torch sees {n_torch}"):
+            resolve_device(f"cuda:{n_torch}")
+        with pytest.raises(ImportError):
+            _device.warp_module()
+    finally:
+        _device._warp.cache_clear()

@@ -51,12 +51,13 @@ def _warp():
     return wp
 
 
-def _warp_cuda_count() -> int | None:
-    """CUDA devices Warp sees; ``None`` where Warp is not installed (torch-only use, e.g. knife inference)."""
+def _cuda_counts() -> tuple[int | None, int]:
+    """(CUDA devices Warp sees, ``None`` where Warp is not installed; CUDA devices torch sees)."""
+    n_torch = torch.cuda.device_count() if torch.cuda.is_available() else 0
     try:
-        return _warp().get_cuda_device_count()
+        return _warp().get_cuda_device_count(), n_torch
     except ImportError:
-        return None
+        return None, n_torch
 
 
 def cuda_device_count() -> int:
@@ -65,8 +66,7 @@ def cuda_device_count() -> int:
     Where Warp is not installed, the torch count: torch-only code (the knife estimator) still runs there, and
     the Warp code paths fail at their own ``import warp`` with an ImportError that names the package.
     """
-    n_torch = torch.cuda.device_count() if torch.cuda.is_available() else 0
-    n_warp = _warp_cuda_count()
+    n_warp, n_torch = _cuda_counts()
     return n_torch if n_warp is None else min(n_warp, n_torch)
 
 
@@ -109,11 +109,11 @@ def resolve_device(spec: str | Device | None = None) -> Device:
         return Device("cpu", torch.device("cpu"))
     i = int(index) if index is not None else 0
     if i >= n:
-        n_warp = _warp_cuda_count()
+        n_warp, n_torch = _cuda_counts()
         raise ValueError(
             f"device {spec!r} (from {source}) requested, but this machine has {n} usable CUDA device(s) "
-            f"(Warp {'is not installed' if n_warp is None else f'sees {n_warp}'}, torch sees "
-            f"{torch.cuda.device_count() if torch.cuda.is_available() else 0}); use --device cpu or auto"
+            f"(Warp {'is not installed' if n_warp is None else f'sees {n_warp}'}, torch sees {n_torch}); "
+            "use --device cpu or auto"
         )
     return Device(f"cuda:{i}", torch.device("cuda", i))
 

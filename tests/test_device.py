@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import pytest
 import torch
@@ -63,8 +64,6 @@ def test_device_passthrough():
 
 def test_without_warp_counts_torch_devices(monkeypatch):
     """Torch-only use (knife inference on a machine without Warp): the torch count, and a clear error."""
-    import sys
-
     from cfw_learn import _device
 
     monkeypatch.setitem(sys.modules, "warp", None)  # `import warp` raises ImportError

@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
-# One GPU-machine session for every benchmark that needs a GPU (see ../shared/GPU.md for installing the
-# wheels first):   export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh [steps...]
-# Steps (default all): tests kin fd safety envs. Each step is time-limited and never stops the others.
+# One GPU-machine session for every benchmark that needs a GPU. Install first (benchmarks/gpu_wheels.sh here, then
+# call 1 carrying .device/p1: `mkdir -p /tmp/w && cp .device/p1/* /tmp/w/`; call 2 carrying .device/p2:
+#   bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh fd safety knife
+# and later calls on the warm machine: export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh envs tests
+# Steps (default all): tests kin fd safety knife envs. Each step is time-limited and never stops the others, and
+# writes straight under $OUT, so a call stopped at its limit still brings back the steps that finished.
 set -u
 OUT=${OUT:-runs/gpu}
 mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1
-steps=${*:-tests kin fd safety envs}
+export PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-disable}  # nothing here renders through MuJoCo GL
+steps=${*:-tests kin fd safety knife envs}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 for s in $steps; do
   echo "=== $s"
@@ -19,6 +22,8 @@ for s in $steps; do
     fd) timeout 170 python3 benchmarks/forward_dynamics.py --device cuda --out "$OUT" 2>&1 | tail -30 ;;
     safety) timeout 170 python3 -m train.cli safety bench --device cuda --set baseline_cycles=30 --out /tmp/safety_bench --json \
              > "$OUT/safety_bench.json" 2> "$OUT/safety_bench.log"; tail -5 "$OUT/safety_bench.log" ;;
+    knife) timeout 200 python3 benchmarks/knife.py --device cuda --skip-cpu --sim --calls 300 --warmup 30 --min-s 0.5 \
+             --out "$OUT/knife_bench.json" 2> "$OUT/knife_bench.log"; grep -v "it/s" "$OUT/knife_bench.log" | tail -25 ;;
     envs) timeout 300 python3 -m train.cli bench envs --device cuda --out /tmp/envs_bench --json \
              > "$OUT/envs_bench.json" 2> "$OUT/envs_bench.log"; tail -5 "$OUT/envs_bench.log" ;;
   esac

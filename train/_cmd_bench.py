@@ -40,7 +40,7 @@ class BenchEnvsConfig(Config):
     Attributes:
         quick: Smoke profile: tiny world counts and few steps.
         analytic_worlds: World counts of the analytic vector env (default CPU 1024/8192/32768, CUDA up to 1M).
-        mujoco_worlds: World counts of the MuJoCo Warp vector env (default CPU 16, CUDA 16384).
+        mujoco_worlds: World counts of the MuJoCo Warp vector env (default CPU 16, CUDA 4096/16384/65536).
         loop_envs: Single envs of the Python-loop baseline.
         mujoco_c_worlds: Worlds of the MuJoCo C baseline.
         steps: Timed cycles per measurement (after warm-up).
@@ -151,7 +151,7 @@ def bench_envs(cfg: BenchEnvsConfig, ctx: RunContext) -> dict:
     dev = ctx.device
     cuda = dev.is_cuda
     aw = cfg.analytic_worlds or ((1024, 16384, 131072, 1048576) if cuda else (1024, 8192, 32768))
-    mw = cfg.mujoco_worlds or ((4096, 16384) if cuda else (16,))
+    mw = cfg.mujoco_worlds or ((4096, 16384, 65536) if cuda else (16,))
     steps, warm, loop_n, mjc_n = cfg.steps, cfg.warmup, cfg.loop_envs, cfg.mujoco_c_worlds
     if cfg.quick:
         aw, mw, steps, warm, loop_n, mjc_n = (64,), (2,), 3, 1, 2, 2

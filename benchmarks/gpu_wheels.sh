@@ -5,7 +5,7 @@
 #   bash benchmarks/gpu_wheels.sh          # here, once: writes .device/p1 and .device/p2 (git-ignored)
 #
 # Warp's wheel (150 MB, deflate) is unpacked and re-packed as one xz tar (106 MB for 1.20.1) split at 60 MB; the
-# other wheels (18 MB) ride with the last piece. On the device:
+# other wheels (18 MB) ride with the last piece (or get a part of their own). On the device, for two parts:
 #   call 1 (carry .device/p1):  mkdir -p /tmp/w && cp .device/p1/* /tmp/w/
 #   call 2 (carry .device/p2):  bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && <command>
 # Later calls on the same warm machine start with `export PYTHONPATH=/tmp/site:$PWD &&` (it goes back after 30 s idle).
@@ -39,6 +39,10 @@ tmp=$(mktemp -d) && trap 'rm -rf "$tmp"' EXIT
 split -b "$piece" -d -a 1 "$tmp/warp.tar.xz" "$tmp/warp.tar.xz."
 n=$(ls "$tmp"/warp.tar.xz.? | wc -l)
 for k in $(seq 0 $((n - 1))); do mkdir -p "$dest/p$((k + 1))" && mv "$tmp/warp.tar.xz.$k" "$dest/p$((k + 1))/"; done
+# The other wheels ride with the last piece unless that part would pass cap bytes; then they get a part of their own.
+cap=64000000  # 64 MiB = 67.1 MB per call, less the checkout (~2.3 MB) and a margin
+others=$(find "$dest/dl" -name '*.whl' ! -name 'warp_lang-*' -printf '%s\n' | awk '{s += $1} END {print s + 0}')
+if (( $(stat -c %s "$dest/p$n/warp.tar.xz.$((n - 1))") + others > cap )); then n=$((n + 1)) && mkdir -p "$dest/p$n"; fi
 find "$dest/dl" -name '*.whl' ! -name 'warp_lang-*' -exec mv {} "$dest/p$n/" \;
 rm -rf "$dest/dl"
 ( cd "$dest" && du -sh p[0-9]* )

@@ -12,6 +12,7 @@ from knife_net._sim import (
     generate,
     randomization_profile,
     recommended_roi,
+    sample_loads,
     sample_source_knives,
     sim_throughput,
 )
@@ -61,6 +62,21 @@ def test_elastica_rejects_bad_input():
 @pytest.fixture(scope="module")
 def sim6():
     return KnifeSim(KNIFE, CameraParams(), nworld=6, device="cpu", seed=1)
+
+
+def test_default_dataset_loads_cover_the_issue_ranges():
+    """`cfw knife make-dataset`'s default loads reach Δx 20 mm, Δz 30 mm, Δφ 45° (issue 5), by the elastica."""
+    from train._cmd_knife import MakeDatasetConfig
+
+    phi_max = MakeDatasetConfig().phi_max_deg
+    loads = sample_loads(KNIFE, 4000, np.random.default_rng(0), phi_max_deg=phi_max)
+    pushed = np.flatnonzero((loads["beta_deg"] > -5) & (loads["beta_deg"] < 15))
+    top = pushed[np.argsort(-loads["alpha"][pushed])[:6]]
+    tips = [elastica_tip(KNIFE.length_mm, EI, tuple(loads["force_n"][i]), float(loads["moment_nm"][i])) for i in top]
+    assert max(t.dx_mm for t in tips) >= 20.0
+    assert max(t.dz_mm for t in tips) >= 30.0
+    assert 45.0 <= max(t.dphi_deg for t in tips) <= phi_max + 1.0  # α_max(β) is interpolated between 6 tilts
+    assert loads["alpha"].min() < 0.01 * loads["alpha"].max()  # and down to the undeformed blade
 
 
 def test_chain_matches_elastica(sim6):

@@ -21,7 +21,8 @@ for s in $steps; do
   case $s in
     data)
       # 103 200 train / 2 400 val / 14 400 test frames: on the CPU the whole-network runs were data-limited at
-      # 22 400 and 67 200 train frames (docs/RESULTS.md); seed 6 is the CPU runs' set, so the numbers compare.
+      # 22 400 and 67 200 train frames (docs/RESULTS.md); seed 6 is the CPU runs' set, so the numbers compare (those
+      # from 2026-12-20 on: earlier sets aimed the loads at 45°, the default is now 52° so that Δx reaches 20 mm).
       cfw knife make-dataset --device cuda --out "$D/target" --set n_states=60000 --set frames_per_state=2 \
         --set 'fractions=[0.86,0.02,0.12]' --set seed=6 --json > "$OUT/ds_target.json" 2> "$OUT/ds_target.log"
       cfw knife make-dataset --device cuda --out "$D/ood" --set profile=ood --set split=ood --set n_states=1000 \

@@ -48,7 +48,7 @@ def sim_dataset_meta(
         "knife": knife,
         "label_ranges": sim_label_ranges(knife, phi_max_deg),
         "source": "sim",
-        "preprocess": {"roi": list(recommended_roi(camera, knife)), "input_size": input_size},
+        "preprocess": {"roi": list(recommended_roi(camera, knife, phi_max_deg)), "input_size": input_size},
         "generator": generator,
     }
 

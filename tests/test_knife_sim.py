@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from knife_net import CameraParams, KnifeParams, KnifeSim, elastica_tip, linear_tip
+from knife_net import CameraParams, KnifeParams, KnifeSim, elastica_tip, linear_tip, sim_dataset_meta
 from knife_net._augment import augment_images, augment_profile
 from knife_net._sim import (
     _envelope_fractions,
@@ -168,8 +168,15 @@ def test_roi_and_source_knives():
     roi = recommended_roi(full, KNIFE)
     assert 0 <= roi[0] < 0.15 and roi[2] > 0.75 and roi[1] < 0.25 and roi[3] > 0.75
     assert recommended_roi(CameraParams(), KNIFE) == (0.0, 0.0, 1.0, 1.0), "a cropped camera renders the ROI itself"
-    # the default crop holds the blade envelope with room for the camera jitter (+-1.5 mm, +-0.75 deg: ~14 ref px)
-    lo, hi = _envelope_fractions(CameraParams(), KNIFE, 50.0)
+    # a simulated set's ROI holds the blade at the tip angle its loads aim at
+    meta = sim_dataset_meta(KNIFE, full, 52.0, 128, {})
+    roi52 = list(recommended_roi(full, KNIFE, 52.0))
+    assert meta["preprocess"]["roi"] == roi52 != list(recommended_roi(full, KNIFE, 50.0))
+    # the default crop holds the blade envelope of `cfw knife make-dataset`'s loads with room for the camera jitter
+    # (+-1.5 mm, +-0.75 deg: ~14 ref px)
+    from train._cmd_knife import MakeDatasetConfig
+
+    lo, hi = _envelope_fractions(CameraParams(), KNIFE, max(50.0, MakeDatasetConfig().phi_max_deg))
     assert np.all(lo * [544, 357] >= 20) and np.all((1 - hi) * [544, 357] >= 20), (lo, hi)
     knives = sample_source_knives(5, np.random.default_rng(0))
     assert len({k.length_mm for k, _ in knives}) == 5

@@ -13,13 +13,11 @@ from cfw_learn import Device, atomic_write_json, resolve_device
 
 from ._dataset import DatasetWriter, assign_splits, load_dataset
 from ._model import LABEL_KEYS, ModelConfig, load_checkpoint
-from ._sim import CameraParams, KnifeParams
+from ._sim import PHI_MAX_DEG, CameraParams, KnifeParams
 from ._simgen import generate, sim_dataset_meta
 from ._train import TrainConfig, metrics_from_predictions, plot_pred_vs_true, predict, train
 
 __all__ = ["demo_step"]
-
-PHI_MAX_DEG = 50.0  # tip angle the demo loads aim at (generate's default)
 
 log = logging.getLogger(__name__)
 

@@ -50,6 +50,7 @@ __all__ = [
     "CameraParams",
     "KnifeParams",
     "KnifeSim",
+    "PHI_MAX_DEG",
     "RandomizationParams",
     "randomization_profile",
     "build_mjcf",
@@ -60,6 +61,10 @@ __all__ = [
     "sample_source_knives",
     "sim_throughput",
 ]
+
+PHI_MAX_DEG = 52.0
+"""Default tip angle (deg) that the largest sampled loads reach: at 52° the nominal 100 mm blade's tip shortening
+covers the issue's Δx 0–20 mm (at 45° it tops out at 16 mm); Δz then reaches about 56 mm, Δφ 52°."""
 
 _CLAMP_LEN = 0.030  # m, clamp block length behind the clamp edge (x < 0)
 _CLAMP_TOP = 0.006  # m, height of the clamp top above the blade mid-surface (camera side)
@@ -701,7 +706,7 @@ def sample_loads(
     knife: KnifeParams,
     n: int,
     rng: np.random.Generator,
-    phi_max_deg: float = 50.0,
+    phi_max_deg: float = PHI_MAX_DEG,
     beta_range_deg: tuple[float, float] = (-30.0, 45.0),
     moment_frac: float = 0.0,
 ) -> dict[str, np.ndarray]:
@@ -753,7 +758,7 @@ def _blade_envelope_mm(knife: KnifeParams, phi_max_deg: float) -> np.ndarray:
 def recommended_roi(
     camera: CameraParams | None = None,
     knife: KnifeParams | None = None,
-    phi_max_deg: float = 50.0,
+    phi_max_deg: float = PHI_MAX_DEG,
     margin: float = 0.04,
 ) -> tuple[float, float, float, float]:
     """Preprocessing crop ``(x0, y0, x1, y1)`` (fractions of the rendered image) for the network input.

@@ -22,7 +22,15 @@ import numpy as np
 
 from cfw_learn import resolve_device
 
-from ._sim import CameraParams, KnifeParams, KnifeSim, randomization_profile, recommended_roi, sample_loads
+from ._sim import (
+    PHI_MAX_DEG,
+    CameraParams,
+    KnifeParams,
+    KnifeSim,
+    randomization_profile,
+    recommended_roi,
+    sample_loads,
+)
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +70,7 @@ def generate(
     seed: int = 0,
     device: str | None = None,
     batch_worlds: int = 64,
-    phi_max_deg: float = 50.0,
+    phi_max_deg: float = PHI_MAX_DEG,
     moment_frac: float = 0.0,
     augment: bool = True,
     state_offset: int = 0,
@@ -330,7 +338,7 @@ def sim_throughput(
         raise ValueError(f"n_images must be an int >= 1, got {n_images!r}")
     job = _Job(
         knife=KnifeParams(), camera=cam, n_states=10**9, frames_per_state=frames_per_state, profile="train",
-        seed=seed, device=dev.warp, nworld=B, phi_max_deg=50.0, moment_frac=0.0, augment=augment, state_offset=0,
+        seed=seed, device=dev.warp, nworld=B, phi_max_deg=PHI_MAX_DEG, moment_frac=0.0, augment=augment, state_offset=0,
     )  # fmt: skip
     wp = __import__("warp")
     sim = KnifeSim(job.knife, cam, nworld=B, device=dev.warp, seed=seed)

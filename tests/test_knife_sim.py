@@ -176,7 +176,7 @@ def test_roi_and_source_knives():
     # (+-1.5 mm, +-0.75 deg: ~14 ref px)
     from train._cmd_knife import MakeDatasetConfig
 
-    lo, hi = _envelope_fractions(CameraParams(), KNIFE, max(50.0, MakeDatasetConfig().phi_max_deg))
+    lo, hi = _envelope_fractions(CameraParams(), KNIFE, MakeDatasetConfig().phi_max_deg)
     assert np.all(lo * [544, 357] >= 20) and np.all((1 - hi) * [544, 357] >= 20), (lo, hi)
     knives = sample_source_knives(5, np.random.default_rng(0))
     assert len({k.length_mm for k, _ in knives}) == 5

@@ -58,8 +58,8 @@ class MakeDatasetConfig(Config):
         profile: ``train`` (training randomization) or ``ood`` (unseen lighting, blur, 20 % of dots occluded).
         split: ``auto`` (by state, ``fractions`` train/val/test) or one split name for every frame.
         fractions: train/val/test fractions of the states for ``split=auto``.
-        phi_max_deg: largest tip angle the sampled loads aim at. 52° so that the 100 mm blade covers the issue's
-            Δx 0–20 mm (at 45° its shortening tops out at 16 mm; Δz then reaches 56 mm, Δφ 52°).
+        phi_max_deg: largest tip angle the sampled loads aim at (``knife_net.PHI_MAX_DEG``, 52°: the 100 mm blade
+            then covers the issue's Δx 0–20 mm).
         seed: simulator, loads, appearance, splits.
         batch_worlds: worlds per simulator batch (0 = 64 on the CPU, 4096 on CUDA).
         workers: simulator processes on the CPU (0 = 2 on the CPU, 1 on CUDA).
@@ -74,7 +74,7 @@ class MakeDatasetConfig(Config):
     profile: str = "train"
     split: str = "auto"
     fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    phi_max_deg: float = 52.0
+    phi_max_deg: float = dataclasses.field(default_factory=lambda: _knife().PHI_MAX_DEG)
     seed: int = 0
     batch_worlds: int = 0
     workers: int = 0

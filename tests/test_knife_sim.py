@@ -168,10 +168,10 @@ def test_roi_and_source_knives():
     roi = recommended_roi(full, KNIFE)
     assert 0 <= roi[0] < 0.15 and roi[2] > 0.75 and roi[1] < 0.25 and roi[3] > 0.75
     assert recommended_roi(CameraParams(), KNIFE) == (0.0, 0.0, 1.0, 1.0), "a cropped camera renders the ROI itself"
-    # a simulated set's ROI holds the blade at the tip angle its loads aim at
-    meta = sim_dataset_meta(KNIFE, full, 52.0, 128, {})
-    roi52 = list(recommended_roi(full, KNIFE, 52.0))
-    assert meta["preprocess"]["roi"] == roi52 != list(recommended_roi(full, KNIFE, 50.0))
+    # a simulated set's ROI holds the blade at the tip angle its loads aim at, not at recommended_roi's default
+    meta = sim_dataset_meta(KNIFE, full, 45.0, 128, {})
+    roi45 = list(recommended_roi(full, KNIFE, 45.0))
+    assert meta["preprocess"]["roi"] == roi45 != list(recommended_roi(full, KNIFE))
     # the default crop holds the blade envelope of `cfw knife make-dataset`'s loads with room for the camera jitter
     # (+-1.5 mm, +-0.75 deg: ~14 ref px)
     from train._cmd_knife import MakeDatasetConfig

@@ -29,7 +29,7 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 @dataclasses.dataclass
 class PreprocessParams(Config):
-    """Crop → brightness/contrast → resize → normalize.
+    """Crop → brightness/contrast → resize → [local contrast normalization] → [low-pass] → normalize.
 
     Attributes:
         roi: ``(x0, y0, x1, y1)`` as fractions of width/height, ``0 <= x0 < x1 <= 1``.
@@ -39,6 +39,11 @@ class PreprocessParams(Config):
         blur_sigma_px: Gaussian low-pass of the resized network input, sigma in input pixels (0 = off). A
             fixed pre-blur makes the model see every image at least this blurred, so a camera that is more
             out of focus than any training image moves the input less (a robustness knob, paid for in detail).
+        lcn_sigma_px: local contrast normalization of the resized input, sigma in input pixels of its Gaussian
+            window (0 = off). On, the input becomes grey ``128 + 48 (Y - m) / (s + 4)`` in all three channels, with
+            ``Y`` the luminance and ``m``, ``s`` its mean and standard deviation over the window: the light's
+            colour, level and slow fall-off across the blade are divided out, so lighting the model has not seen
+            moves the input less (a robustness knob, paid for in colour and in the noise of flat regions).
     """
 
     roi: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
@@ -46,6 +51,7 @@ class PreprocessParams(Config):
     contrast: float = 1.0
     brightness: float = 0.0
     blur_sigma_px: float = 0.0
+    lcn_sigma_px: float = 0.0
 
     def validate(self) -> None:
         super().validate()
@@ -60,6 +66,11 @@ class PreprocessParams(Config):
             raise ValueError(f"brightness={self.brightness!r}: expected a finite value in [-255, 255]")
         if not (np.isfinite(self.blur_sigma_px) and 0 <= self.blur_sigma_px <= 16):
             raise ValueError(f"blur_sigma_px={self.blur_sigma_px!r}: expected a finite value in [0, 16] (input px)")
+        if not (np.isfinite(self.lcn_sigma_px) and 0 <= self.lcn_sigma_px <= self.input_size / 4):
+            raise ValueError(
+                f"lcn_sigma_px={self.lcn_sigma_px!r}: expected a finite value in [0, input_size / 4 = "
+                f"{self.input_size / 4:g}] (input px, 0 = off)"
+            )
 
     def roi_pixels(self, width: int, height: int) -> tuple[int, int, int, int]:
         """The ROI as integer pixel bounds ``(x0, y0, x1, y1)`` of a ``width × height`` image."""
@@ -75,7 +86,7 @@ def _check_image(img: np.ndarray) -> None:
 
 
 def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
-    """One RGB uint8 ``(H, W, 3)`` image → crop → brightness/contrast → resize → low-pass: uint8 ``(S, S, 3)``."""
+    """One RGB uint8 ``(H, W, 3)`` image → crop → brightness/contrast → resize → LCN → low-pass: uint8 ``(S, S, 3)``."""
     _check_image(img)
     h, w = img.shape[:2]
     x0, y0, x1, y1 = params.roi_pixels(w, h)
@@ -85,6 +96,14 @@ def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
     s = params.input_size
     interp = cv2.INTER_AREA if crop.shape[0] >= s and crop.shape[1] >= s else cv2.INTER_LINEAR
     small = cv2.resize(crop, (s, s), interpolation=interp)
+    if params.lcn_sigma_px > 0:
+        y = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        k = float(params.lcn_sigma_px)
+        m = cv2.GaussianBlur(y, (0, 0), k, borderType=cv2.BORDER_REFLECT_101)
+        d = y - m
+        sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), k, borderType=cv2.BORDER_REFLECT_101))
+        grey = np.clip(np.rint(128.0 + 48.0 * d / (sd + 4.0)), 0, 255).astype(np.uint8)
+        small = cv2.merge((grey, grey, grey))
     if params.blur_sigma_px > 0:
         small = cv2.GaussianBlur(small, (0, 0), float(params.blur_sigma_px), borderType=cv2.BORDER_REFLECT_101)
     return small

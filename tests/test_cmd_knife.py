@@ -36,7 +36,7 @@ def runs(tmp_path_factory):
     r["ood"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "ood"), "--set", "profile=ood",
                     "--set", "split=ood", "--set", "workers=1")  # fmt: skip
     r["pre"] = _run("knife", "pretrain", "--quick", "--data", str(root / "src"), "--out", str(root / "pre"),
-                    "--set", "blur_sigma_px=0.5")  # fmt: skip
+                    "--set", "blur_sigma_px=0.5", "--set", "lcn_sigma_px=4")  # fmt: skip
     r["tr"] = _run("knife", "train", "--quick", "--data", str(root / "ds"), "--pretrained",
                    str(root / "pre" / "best.pt"), "--out", str(root / "tr"))  # fmt: skip
     return r
@@ -76,9 +76,11 @@ def test_pretrain_and_transfer_write_loadable_checkpoints(runs):
     assert torch.equal(a["features.0.0.weight"], b["features.0.0.weight"])
     assert torch.equal(a["features.17.conv.0.0.weight"], b["features.17.conv.0.0.weight"])
     assert (root / "tr" / "loss.png").read_bytes()[:8] == PNG
-    # The transfer keeps the pretrained network's low-pass (not the dataset's none) unless told otherwise.
+    # The transfer keeps the pretrained network's input filtering (not the dataset's none) unless told otherwise.
     assert ck["preprocess"]["blur_sigma_px"] == 0.5 == pre.preprocess["blur_sigma_px"]
-    assert knife_net.read_meta(root / "ds")["preprocess"].get("blur_sigma_px", 0.0) == 0.0
+    assert ck["preprocess"]["lcn_sigma_px"] == 4 == pre.preprocess["lcn_sigma_px"]
+    ds_pre = knife_net.read_meta(root / "ds")["preprocess"]
+    assert ds_pre.get("blur_sigma_px", 0.0) == 0.0 and ds_pre.get("lcn_sigma_px", 0.0) == 0.0
 
 
 def test_eval_keys_match_a_numpy_reference_and_report_writes_results(runs, tmp_path):

@@ -1,4 +1,4 @@
-"""knife_net preprocessing (crop → brightness/contrast → resize → low-pass) against NumPy/SciPy references.
+"""knife_net preprocessing (crop → brightness/contrast → resize → CLAHE → low-pass) against NumPy/SciPy references.
 
 References: the crop is array slicing of the ROI fractions, brightness/contrast is ``clip(round(a·x + b))``,
 an integer-factor area resize is the block mean, the low-pass is ``scipy.ndimage.gaussian_filter`` (mirror
@@ -8,6 +8,7 @@ point, so uint8 outputs may differ from the float references by one level (``ato
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import scipy.ndimage
@@ -60,3 +61,52 @@ def test_low_pass_removes_detail_and_keeps_mean(img):
 def test_bad_blur_named(bad):
     with pytest.raises(ValueError, match="blur_sigma_px"):
         PreprocessParams(blur_sigma_px=bad).validate()
+
+
+def _lcn_reference(small: np.ndarray, sigma: float) -> np.ndarray:
+    """``128 + 48 (Y - m) / (s + 4)`` with SciPy's Gaussian (mirror border, 4 σ like OpenCV's float kernels).
+
+    ``Y`` is OpenCV's fixed-point BT.601 luma (checked against the float formula to one level): one level of
+    ``Y`` in a flat region, where ``s`` is small, is up to 12 output levels, more than the test's tolerance.
+    """
+    y = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    assert np.abs(y - small.astype(np.float64) @ [0.299, 0.587, 0.114]).max() <= 1
+    m = scipy.ndimage.gaussian_filter(y, sigma, mode="mirror", truncate=4.0)
+    s = np.sqrt(scipy.ndimage.gaussian_filter((y - m) ** 2, sigma, mode="mirror", truncate=4.0))
+    return np.clip(np.rint(128 + 48 * (y - m) / (s + 4)), 0, 255)
+
+
+@pytest.mark.parametrize("sigma", [2.0, 6.0])
+def test_local_contrast_normalization_matches_reference(img, sigma):
+    p = PreprocessParams(input_size=64, lcn_sigma_px=sigma)
+    out = preprocess_uint8(img, p)
+    ref = _lcn_reference(preprocess_uint8(img, PreprocessParams(input_size=64)), sigma)
+    assert (out[..., 0] == out[..., 1]).all() and (out[..., 0] == out[..., 2]).all(), "grey in all three channels"
+    assert np.abs(out[..., 0].astype(np.int64) - ref).max() <= 1
+
+
+def _blade(gain: np.ndarray, tint=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """A grey blade with a 12 px grid of dark dots on a darker background, times a per-pixel ``gain`` and a tint."""
+    yy, xx = np.mgrid[0:96, 0:128]
+    scene = np.where((xx > 8) & (xx < 120) & (yy > 8) & (yy < 88), 0.75, 0.3)
+    scene = np.where(((xx % 12 - 6) ** 2 + (yy % 12 - 6) ** 2 < 9) & (scene > 0.5), 0.1, scene)
+    rgb = scene[..., None] * gain[..., None] * np.asarray(tint)[None, None]
+    return np.clip(np.rint(255 * rgb), 0, 255).astype(np.uint8)
+
+
+def test_local_contrast_normalization_divides_out_lighting():
+    """Dim, tinted light falling off across the blade barely moves the normalized input; the plain one moves a lot."""
+    x = np.linspace(0.0, 1.0, 128)[None, :].repeat(96, 0)
+    lit = _blade(np.ones((96, 128)))
+    dim = _blade(0.75 - 0.45 * x, tint=(1.25, 1.0, 0.7))  # gain 0.75 → 0.30 across, warm tint
+    p0, p1 = PreprocessParams(input_size=64), PreprocessParams(input_size=64, lcn_sigma_px=4.0)
+    plain = np.abs(preprocess_uint8(lit, p0).astype(float) - preprocess_uint8(dim, p0)).mean()
+    eq_lit, eq_dim = preprocess_uint8(lit, p1).astype(float), preprocess_uint8(dim, p1).astype(float)
+    assert np.abs(eq_lit - eq_dim).mean() < 0.1 * plain
+    assert eq_lit.std() > 20, "the dots and the blade's edge stay"
+
+
+@pytest.mark.parametrize(("bad", "size"), [(-1.0, 64), (float("nan"), 64), (16.5, 64), (33.0, 128)])
+def test_bad_lcn_named(bad, size):
+    with pytest.raises(ValueError, match="lcn_sigma_px"):
+        PreprocessParams(input_size=size, lcn_sigma_px=bad).validate()

@@ -191,6 +191,9 @@ class KnifeTrainConfig(Config):
         blur_sigma_px: fixed Gaussian low-pass of the network input in input pixels (``PreprocessParams.
             blur_sigma_px``; negative, the default = the ``pretrained`` checkpoint's, else the dataset's). Stored in
             the checkpoint, so the runtime and ``cfw knife eval`` filter the same way.
+        lcn_sigma_px: local contrast normalization window of the network input (``PreprocessParams.lcn_sigma_px``,
+            0 = off; negative, the default = the ``pretrained`` checkpoint's, else the dataset's). Stored in the
+            checkpoint like ``blur_sigma_px``.
         train: the training config (knife_net.TrainConfig).
         quick: tiny smoke profile (2 epochs, 64 px input).
     """
@@ -201,6 +204,7 @@ class KnifeTrainConfig(Config):
     study_steps: int = 600
     input_size: int = 0
     blur_sigma_px: float = -1.0
+    lcn_sigma_px: float = -1.0
     train: Any = None
     quick: bool = False
 
@@ -217,6 +221,8 @@ class KnifeTrainConfig(Config):
         check(self.input_size == 0 or 32 <= self.input_size <= 1024, "input_size", self.input_size, "0 or 32..1024")
         check(math.isfinite(self.blur_sigma_px) and self.blur_sigma_px <= 16, "blur_sigma_px", self.blur_sigma_px,
               "a number <= 16 (input pixels; negative = the dataset's)")  # fmt: skip
+        check(math.isfinite(self.lcn_sigma_px) and self.lcn_sigma_px <= 256, "lcn_sigma_px", self.lcn_sigma_px,
+              "a number <= 256 (input pixels, 0 = off; negative = the dataset's)")  # fmt: skip
 
 
 def _train_args(p) -> None:
@@ -238,14 +244,16 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     kn = _knife()
     pre = None
     over: dict[str, Any] = {}
-    if cfg.pretrained:  # a transfer keeps the pretrained network's input size and low-pass (the crop stays the data's)
+    if cfg.pretrained:  # a transfer keeps the pretrained network's input filtering (the crop stays the data's)
         ck_pre = kn.load_checkpoint(cfg.pretrained)[1].get("preprocess") or {}
-        over.update({k: ck_pre[k] for k in ("input_size", "blur_sigma_px") if k in ck_pre})
+        over.update({k: ck_pre[k] for k in ("input_size", "blur_sigma_px", "lcn_sigma_px") if k in ck_pre})
     size = 64 if cfg.quick else cfg.input_size
     if size:
         over["input_size"] = size
     if cfg.blur_sigma_px >= 0:
         over["blur_sigma_px"] = cfg.blur_sigma_px
+    if cfg.lcn_sigma_px >= 0:
+        over["lcn_sigma_px"] = cfg.lcn_sigma_px
     if over:
         pre = kn.PreprocessParams.from_dict({**kn.read_meta(cfg.data).get("preprocess", {}), **over})
     ds = kn.load_dataset(cfg.data, preprocess=pre)

@@ -1,9 +1,11 @@
-"""knife_net preprocessing (crop → brightness/contrast → resize → CLAHE → low-pass) against NumPy/SciPy references.
+"""knife_net preprocessing (crop → brightness/contrast → resize → local contrast normalization → low-pass).
 
-References: the crop is array slicing of the ROI fractions, brightness/contrast is ``clip(round(a·x + b))``,
-an integer-factor area resize is the block mean, the low-pass is ``scipy.ndimage.gaussian_filter`` (mirror
-border = OpenCV's BORDER_REFLECT_101, truncated at 3 σ like OpenCV's uint8 kernels). OpenCV works in fixed
-point, so uint8 outputs may differ from the float references by one level (``atol = 1``).
+References (NumPy/SciPy): the crop is array slicing of the ROI fractions, brightness/contrast is
+``clip(round(a·x + b))``, an integer-factor area resize is the block mean, the low-pass is
+``scipy.ndimage.gaussian_filter`` (mirror border = OpenCV's BORDER_REFLECT_101, truncated at 3 σ like OpenCV's
+uint8 kernels), the local contrast normalization is its formula over ``scipy.ndimage.gaussian_filter`` (4 σ, like
+OpenCV's float kernels). OpenCV works in fixed point, so uint8 outputs may differ from the float references by
+one level (``atol = 1``).
 """
 
 from __future__ import annotations

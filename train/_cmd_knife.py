@@ -239,6 +239,10 @@ def _train_cfg(cfg: KnifeTrainConfig, ctx: RunContext):
     return t
 
 
+# PreprocessParams fields that KnifeTrainConfig overrides (negative = keep) and a transfer takes from its checkpoint.
+_INPUT_FILTERS = ("blur_sigma_px", "lcn_sigma_px")
+
+
 def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     """The dataset's ``splits``, validated and read once (labels, PNG headers) and then divided by split."""
     kn = _knife()
@@ -246,14 +250,11 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     over: dict[str, Any] = {}
     if cfg.pretrained:  # a transfer keeps the pretrained network's input filtering (the crop stays the data's)
         ck_pre = kn.load_checkpoint(cfg.pretrained)[1].get("preprocess") or {}
-        over.update({k: ck_pre[k] for k in ("input_size", "blur_sigma_px", "lcn_sigma_px") if k in ck_pre})
+        over.update({k: ck_pre[k] for k in ("input_size", *_INPUT_FILTERS) if k in ck_pre})
     size = 64 if cfg.quick else cfg.input_size
     if size:
         over["input_size"] = size
-    if cfg.blur_sigma_px >= 0:
-        over["blur_sigma_px"] = cfg.blur_sigma_px
-    if cfg.lcn_sigma_px >= 0:
-        over["lcn_sigma_px"] = cfg.lcn_sigma_px
+    over.update({k: getattr(cfg, k) for k in _INPUT_FILTERS if getattr(cfg, k) >= 0})
     if over:
         pre = kn.PreprocessParams.from_dict({**kn.read_meta(cfg.data).get("preprocess", {}), **over})
     ds = kn.load_dataset(cfg.data, preprocess=pre)

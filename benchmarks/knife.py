@@ -7,9 +7,10 @@
 Rows, all in one process, side by side with their baselines:
 
 - ``cpu``: a 640×480 RGB frame → ``KnifeEstimator`` (OpenCV preprocessing included) and the preprocessed
-  ``(1, 3, S, S)`` input alone, batch 1, p50/p95/max over ``--calls`` calls after a warm-up, per torch thread count
-  and per variant: ``default`` (BN folded, TorchScript-frozen, channels-last), ``eager`` (BN folded, channels-last),
-  ``eager_nchw_unfused`` (the plain model). Goal: p95 ≤ 10 ms with 2 threads, preprocessing included.
+  ``(1, 3, S, S)`` input alone, batch 1, p50/p95/max over ``--calls`` calls after a warm-up, per thread count (torch
+  and OpenCV) and per variant: ``default`` (the OpenCV DNN backend), ``torch_jit`` (torch: BN folded,
+  TorchScript-frozen, channels-last), ``torch_eager`` (BN folded, channels-last), ``eager_nchw_unfused`` (the plain
+  model). Goal: p95 ≤ 10 ms with 2 threads, preprocessing included.
 - ``preprocess``: OpenCV preprocessing alone (latency of one frame, throughput of a batch; CPU op).
 - ``cuda`` (when a GPU is present): batch 1 median, CUDA graph vs eager, input from the host (H2D + D2H + sync
   included) and already on the device (goal ≤ 1 ms); throughput at batch 256/1024/4096 with the preprocessed
@@ -97,9 +98,10 @@ def _model_and_params(args) -> tuple[torch.nn.Module, PreprocessParams, dict[str
 
 
 CPU_VARIANTS = {
-    "default": {},
-    "eager": {"jit": False},
-    "eager_nchw_unfused": {"jit": False, "fuse_bn": False, "channels_last": False},
+    "default": {},  # backend auto = OpenCV DNN on the CPU
+    "torch_jit": {"backend": "torch"},
+    "torch_eager": {"backend": "torch", "jit": False},
+    "eager_nchw_unfused": {"backend": "torch", "jit": False, "fuse_bn": False, "channels_last": False},
 }
 
 
@@ -254,7 +256,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--checkpoint", type=Path, default=None, help="knife checkpoint (else a random-init model)")
     ap.add_argument("--input-size", type=int, default=None, help="network input side (default: checkpoint's or 128)")
     ap.add_argument("--device", default="auto", help="auto: CPU rows always, CUDA rows when a GPU is present")
-    ap.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch CPU thread counts")
+    ap.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch and OpenCV CPU thread counts")
     ap.add_argument("--cpu-variants", choices=["all", "default"], default="all")
     ap.add_argument("--calls", type=int, default=1000, help="timed calls per latency row")
     ap.add_argument("--warmup", type=int, default=50)
@@ -291,10 +293,13 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "rows": [],
     }
-    threads0 = torch.get_num_threads()
+    import cv2
+
+    threads0 = torch.get_num_threads(), cv2.getNumThreads()
     if not args.skip_cpu:
         result["rows"] += bench_cpu(model, pre, ranges, args, frame)
-    torch.set_num_threads(threads0)
+    torch.set_num_threads(threads0[0])
+    cv2.setNumThreads(threads0[1])
     result["rows"] += bench_preprocess(pre, args, frame)
     if dev.is_cuda:
         result["rows"] += bench_cuda(model, pre, ranges, args, frame, dev)

@@ -102,11 +102,10 @@ def preprocess_uint8(img: np.ndarray, params: PreprocessParams) -> np.ndarray:
         m = cv2.GaussianBlur(y, (0, 0), k, borderType=cv2.BORDER_REFLECT_101)
         d = y - m
         sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), k, borderType=cv2.BORDER_REFLECT_101))
-        grey = np.clip(np.rint(128.0 + 48.0 * d / (sd + 4.0)), 0, 255).astype(np.uint8)
-        small = cv2.merge((grey, grey, grey))
-    if params.blur_sigma_px > 0:
+        small = np.clip(np.rint(128.0 + 48.0 * d / (sd + 4.0)), 0, 255).astype(np.uint8)  # grey, (S, S)
+    if params.blur_sigma_px > 0:  # on the one grey channel after LCN: the same result as on its three copies
         small = cv2.GaussianBlur(small, (0, 0), float(params.blur_sigma_px), borderType=cv2.BORDER_REFLECT_101)
-    return small
+    return cv2.merge((small, small, small)) if small.ndim == 2 else small
 
 
 def preprocess_image(img: np.ndarray, params: PreprocessParams, out: np.ndarray | None = None) -> np.ndarray:

@@ -3,15 +3,19 @@
 :class:`KnifeEstimator` wraps a trained :class:`~knife_net._model.KnifeNet` for inference:
 
 - preprocessing is :func:`knife_net.preprocess_image` with the checkpoint's :class:`PreprocessParams`
-  (the one implementation shared with training), written straight into a reusable host buffer;
+  (the one implementation shared with training), run with OpenCV at one thread and written straight into a
+  reusable host buffer;
 - the model runs in eval mode under ``torch.inference_mode`` with channels-last activations and
   BatchNorm folded into the preceding convolution (``fuse_bn``);
 - on CUDA the host buffer is pinned, the input is copied into a static device tensor and the forward pass
   (layout change, optional half precision, denormalization to mm/deg) is captured in one CUDA graph per
   batch size used (captured on the first call of that size after a warm-up; eager fallback when capture
   fails);
-- on the CPU the model is optionally traced and frozen with TorchScript (``jit``), which lets oneDNN
-  prepack the convolution weights.
+- on the CPU the default backend is OpenCV's DNN module (``backend="opencv"``): the same network, exported to
+  ONNX in memory (torch's TorchScript-based exporter, which needs the ``onnx`` package) and run by
+  ``cv2.dnn``, which fuses the layers itself and ran MobileNetV2 at 128 px about 2× faster than torch on a
+  2-core AVX2 CPU, same outputs within 1e-5 (float32). ``backend="torch"`` runs torch instead, optionally
+  traced and frozen with TorchScript (``jit``), which lets oneDNN prepack the convolution weights.
 
 The estimator only needs the RGB image (no depth). It keeps per-instance buffers and is not thread-safe:
 use one estimator per thread.
@@ -128,10 +132,12 @@ class KnifeEstimator:
         batch_size_max: largest batch run at once (bigger inputs are split; sizes the host buffer).
         cuda_graph: capture the CUDA forward pass in a graph per batch size (CUDA only).
         channels_last: run convolutions in channels-last memory format.
-        threads: ``torch.set_num_threads(threads)`` on the CPU (process-wide); ``None`` leaves it.
+        threads: ``torch.set_num_threads(threads)`` and ``cv2.setNumThreads(threads)`` (process-wide); ``None``
+            leaves them.
         precision: ``"fp32"``, ``"bf16"`` or ``"fp16"`` weights and activations (outputs are float32 → float64).
         fuse_bn: fold BatchNorm into the preceding convolution.
-        jit: trace and freeze the CPU model with TorchScript (``None``: on for the CPU, off for CUDA).
+        jit: trace and freeze the CPU model with TorchScript (``None``: on for torch on the CPU, off for CUDA).
+        backend: ``"auto"`` (OpenCV DNN on the CPU, torch on CUDA), ``"opencv"`` (CPU only, fp32) or ``"torch"``.
     """
 
     def __init__(
@@ -148,6 +154,7 @@ class KnifeEstimator:
         precision: str = "fp32",
         fuse_bn: bool = True,
         jit: bool | None = None,
+        backend: str = "auto",
         meta: dict[str, Any] | None = None,
     ) -> None:
         if not isinstance(preprocess, PreprocessParams):
@@ -160,9 +167,25 @@ class KnifeEstimator:
         if threads is not None:
             if not (isinstance(threads, int) and threads >= 1):
                 raise ValueError(f"threads={threads!r}: expected an int >= 1 or None")
+            import cv2
+
             torch.set_num_threads(threads)
-            log.info("KnifeEstimator: torch.set_num_threads(%d)", threads)
+            cv2.setNumThreads(threads)  # preprocessing, and the OpenCV DNN backend
+            log.info("KnifeEstimator: torch.set_num_threads(%d), cv2.setNumThreads(%d)", threads, threads)
         self.device = resolve_device(device)
+        if backend not in _BACKENDS:
+            raise ValueError(f"backend={backend!r}: expected one of {list(_BACKENDS)}")
+        if backend == "auto":
+            backend = "torch" if self.device.is_cuda else "opencv"
+        if backend == "opencv":
+            for bad, why in (
+                (self.device.is_cuda, f"device={self.device} (the OpenCV backend runs on the CPU)"),
+                (precision != "fp32", f"precision={precision!r} (the OpenCV backend runs fp32)"),
+                (bool(jit), "jit=True (TorchScript is the torch backend's)"),
+            ):
+                if bad:
+                    raise ValueError(f"backend='opencv' with {why}: use backend='torch'")
+        self.backend = backend
         self.preprocess = preprocess
         scaler = LabelScaler(label_ranges)  # validates: ValueError naming a bad range
         self.label_ranges = scaler.to_dict()
@@ -186,8 +209,10 @@ class KnifeEstimator:
         core = core.to(self.device.torch).eval()
         self._core = core
         self._fn: nn.Module = core
-        use_jit = (not self.device.is_cuda) if jit is None else bool(jit)
-        if use_jit:
+        self._cvnet: Any = None
+        if backend == "opencv":
+            self._cvnet = _opencv_net(_onnx_bytes(core, self.input_shape))
+        elif (not self.device.is_cuda) if jit is None else bool(jit):
             self._fn = _freeze(core, torch.zeros((1, *self.input_shape), device=self.device.torch))
 
         self._host = self._host_out = torch.empty(0)  # staging buffers (pinned on CUDA), grown on demand
@@ -216,8 +241,8 @@ class KnifeEstimator:
             batch_size_max: largest batch run at once.
             cuda_graph: capture CUDA graphs per batch size (CUDA only).
             channels_last: channels-last convolutions.
-            threads: torch CPU threads (process-wide), ``None`` leaves the current setting.
-            **kwargs: ``precision``, ``fuse_bn``, ``jit`` (see the class).
+            threads: torch and OpenCV CPU threads (process-wide), ``None`` leaves them.
+            **kwargs: ``precision``, ``fuse_bn``, ``jit``, ``backend`` (see the class).
 
         Returns:
             The estimator.
@@ -273,8 +298,9 @@ class KnifeEstimator:
             chunk = batch[i0 : i0 + self.batch_size_max]
             b = len(chunk)
             self._reserve(b)
-            for j, img in enumerate(chunk):
-                preprocess_image(img, self.preprocess, self._host_np[j])
+            with _opencv_single_thread():
+                for j, img in enumerate(chunk):
+                    preprocess_image(img, self.preprocess, self._host_np[j])
             out[i0 : i0 + b] = self._run_host(b)
         return out[0] if single else out
 
@@ -314,6 +340,8 @@ class KnifeEstimator:
         self._check_input_shape(tuple(x.shape))
         if len(x) > self.batch_size_max:
             raise ValueError(f"x: batch {len(x)} > batch_size_max={self.batch_size_max}")
+        if self._cvnet is not None:
+            return torch.from_numpy(self._cv_forward(x.contiguous().numpy()))
         with torch.inference_mode():
             if self.cuda_graph:
                 entry = self._graph(len(x))
@@ -339,6 +367,8 @@ class KnifeEstimator:
 
     def _run_host(self, b: int) -> np.ndarray:
         """Run the first ``b`` rows of the host buffer; returns float64 ``(b, 3)``."""
+        if self._cvnet is not None:
+            return self._cv_forward(self._host_np[:b]).astype(np.float64)
         with torch.inference_mode():
             if not self.device.is_cuda:
                 return self._fn(self._host[:b]).double().numpy()
@@ -352,6 +382,11 @@ class KnifeEstimator:
             self._host_out[:b].copy_(y, non_blocking=True)
             torch.cuda.current_stream(self.device.torch).synchronize()
             return self._host_out[:b].numpy().astype(np.float64)
+
+    def _cv_forward(self, x: np.ndarray) -> np.ndarray:
+        """OpenCV DNN forward of a float32 ``(b, 3, S, S)`` array → float32 ``(b, 3)`` mm/deg."""
+        self._cvnet.setInput(x)
+        return self._cvnet.forward().reshape(len(x), 3)
 
     def _graph(self, b: int) -> _GraphEntry:
         """The CUDA graph of batch size ``b`` (warm-up and capture on first use; eager entry if capture fails)."""
@@ -409,33 +444,15 @@ class KnifeEstimator:
             torch.jit.save(frozen, buf, _extra_files=extra)
         return atomic_write_bytes(path, buf.getvalue())
 
-    def export_onnx(self, path: str | os.PathLike, opset: int = 17) -> Path:
-        """Export to ONNX (preprocessed ``(B, 3, S, S)`` float32 → ``(B, 3)`` mm/deg, dynamic batch).
+    def export_onnx(self, path: str | os.PathLike) -> Path:
+        """Export to ONNX (preprocessed ``(B, 3, S, S)`` float32 → ``(B, 3)`` mm/deg, dynamic batch), atomically.
+
+        The same graph the OpenCV backend runs (opset 17, torch's TorchScript-based exporter), in fp32.
 
         Raises:
-            ImportError: the ``onnx`` package (and, for torch's dynamo exporter, ``onnxscript``) is not installed;
-                it is an optional dependency that ``cfw-learn`` does not pull in.
+            ImportError: the ``onnx`` package is not installed.
         """
-        if importlib.util.find_spec("onnx") is None:
-            raise ImportError("export_onnx needs the optional package 'onnx' (pip install onnx onnxscript); "
-                              "it is not installed. export_torchscript works without it.")  # fmt: skip
-        core = copy.deepcopy(self._core).to("cpu").float().eval()
-        core.dtype = torch.float32
-        example = torch.zeros((1, *self.input_shape), dtype=torch.float32)
-        tmp = Path(path).with_suffix(".onnx.tmp")
-        kwargs: dict[str, Any] = {
-            "input_names": ["image"],
-            "output_names": ["labels"],
-            "dynamic_axes": {"image": {0: "batch"}, "labels": {0: "batch"}},
-            "opset_version": opset,
-        }
-        if importlib.util.find_spec("onnxscript") is None:
-            kwargs["dynamo"] = False
-        torch.onnx.export(core, (example,), str(tmp), **kwargs)
-        try:
-            return atomic_write_bytes(path, tmp.read_bytes())
-        finally:
-            tmp.unlink(missing_ok=True)
+        return atomic_write_bytes(path, _onnx_bytes(self._core, self.input_shape))
 
     def _meta_dict(self) -> dict[str, Any]:
         return {
@@ -452,6 +469,66 @@ class KnifeEstimator:
             f"KnifeEstimator(device={self.device}, input_size={self.preprocess.input_size}, precision={self.precision}"
             f", cuda_graph={self.cuda_graph}, channels_last={self.channels_last}, graphs={sorted(self._graphs)})"
         )
+
+
+_BACKENDS = ("auto", "opencv", "torch")
+
+
+@contextlib.contextmanager
+def _opencv_single_thread():
+    """OpenCV at one thread inside, then restored.
+
+    The preprocessing of one frame is a handful of small ops, whose parallel regions cost more than they save
+    (2-core AMD EPYC, 640×480 → 128 px, OpenCV DNN backend at 2 threads, side by side: frame p50 5.98 vs 7.03 ms,
+    p95 7.29 vs 9.28 ms).
+    """
+    import cv2
+
+    n = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(n)
+
+
+def _onnx_bytes(core: nn.Module, input_shape: tuple[int, ...]) -> bytes:
+    """ONNX model (opset 17, dynamic batch, fp32) of ``core``, via torch's TorchScript-based exporter."""
+    if importlib.util.find_spec("onnx") is None:
+        raise ImportError(
+            "ONNX export (and the OpenCV DNN backend, which runs the ONNX graph) needs the "
+            "package 'onnx' (pip install onnx); it is not installed. Use backend='torch' without it."
+        )
+    core = copy.deepcopy(core).to("cpu").float().eval()
+    core.dtype = torch.float32
+    buf = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore", FutureWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            core,
+            (torch.zeros((1, *input_shape), dtype=torch.float32),),
+            buf,
+            input_names=["image"],
+            output_names=["labels"],
+            dynamic_axes={"image": {0: "batch"}, "labels": {0: "batch"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    return buf.getvalue()
+
+
+def _opencv_net(onnx: bytes) -> Any:
+    """An OpenCV DNN net (CPU, OpenCV's own backend) of an ONNX model."""
+    import cv2
+
+    try:
+        net = cv2.dnn.readNetFromONNX(np.frombuffer(onnx, np.uint8))
+    except cv2.error as e:
+        raise RuntimeError(f"OpenCV {cv2.__version__} DNN could not read the knife network's ONNX graph ({e}); "
+                           "use backend='torch'") from e  # fmt: skip
+    net.setPreferableBackend(cv2.dnn.DNN_BACKEND_OPENCV)
+    return net
 
 
 def _freeze(module: nn.Module, example: torch.Tensor, optimize: bool = True) -> torch.jit.ScriptModule:

@@ -87,6 +87,15 @@ def test_local_contrast_normalization_matches_reference(img, sigma):
     assert np.abs(out[..., 0].astype(np.int64) - ref).max() <= 1
 
 
+def test_lcn_then_low_pass_blurs_each_channel_alike(img):
+    """LCN + low-pass blurs the one grey channel: bit-identical to blurring its three copies (the 3-channel form)."""
+    lcn = preprocess_uint8(img, PreprocessParams(input_size=64, lcn_sigma_px=4.0))
+    both = preprocess_uint8(img, PreprocessParams(input_size=64, lcn_sigma_px=4.0, blur_sigma_px=1.5))
+    ref = cv2.GaussianBlur(lcn, (0, 0), 1.5, borderType=cv2.BORDER_REFLECT_101)
+    assert both.shape == ref.shape == (64, 64, 3) and both.dtype == np.uint8
+    assert np.array_equal(both, ref) and not np.array_equal(both, lcn)
+
+
 def _blade(gain: np.ndarray, tint=(1.0, 1.0, 1.0)) -> np.ndarray:
     """A grey blade with a 12 px grid of dark dots on a darker background, times a per-pixel ``gain`` and a tint."""
     yy, xx = np.mgrid[0:96, 0:128]

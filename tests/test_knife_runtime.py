@@ -67,7 +67,7 @@ def ckpt(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def est(ckpt):
-    """The default CPU estimator (BN folded, traced + frozen, channels-last)."""
+    """The default CPU estimator (the OpenCV DNN backend)."""
     return KnifeEstimator.from_checkpoint(ckpt, device="cpu")
 
 
@@ -90,7 +90,15 @@ def _norm(y: np.ndarray) -> np.ndarray:
     return LabelScaler(RANGES).normalize(np.asarray(y, dtype=np.float64))
 
 
-@pytest.mark.parametrize("opts", [{"fuse_bn": False, "jit": False}, None, {"channels_last": False}])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        None,  # OpenCV DNN
+        {"backend": "torch"},  # BN folded, traced + frozen, channels-last
+        {"backend": "torch", "fuse_bn": False, "jit": False},
+        {"backend": "torch", "channels_last": False},
+    ],
+)
 def test_matches_model_forward(model, ckpt, est, images, opts):
     est = est if opts is None else KnifeEstimator.from_checkpoint(ckpt, device="cpu", **opts)
     ref = _reference(model, images)
@@ -104,8 +112,9 @@ def test_matches_model_forward(model, ckpt, est, images, opts):
     assert np.ptp(ref, axis=0).max() > 1e-3
 
 
-def test_batch_equals_per_image_and_chunking(ckpt, images):
-    est = KnifeEstimator.from_checkpoint(ckpt, device="cpu", batch_size_max=2)
+@pytest.mark.parametrize("backend", ["opencv", "torch"])
+def test_batch_equals_per_image_and_chunking(ckpt, images, backend):
+    est = KnifeEstimator.from_checkpoint(ckpt, device="cpu", batch_size_max=2, backend=backend)
     per = np.stack([est(im) for im in images])
     np.testing.assert_allclose(_norm(est(images)), _norm(per), rtol=0, atol=ATOL, err_msg="array batch (chunks of 2)")
     np.testing.assert_allclose(_norm(est(list(images))), _norm(per), rtol=0, atol=ATOL, err_msg="list batch")
@@ -151,14 +160,17 @@ def test_torchscript_export(est, images, tmp_path):
     assert meta["label_ranges"] == RANGES and meta["label_keys"] == ["dx_mm", "dz_mm", "dphi_deg"]
 
 
-def test_onnx_export_or_clear_error(est, tmp_path):
-    import importlib.util
+def test_onnx_export(est, images, tmp_path):
+    """The exported file is valid ONNX and, run by OpenCV DNN, gives the reference labels."""
+    import cv2
+    import onnx
 
-    if importlib.util.find_spec("onnx") is None:
-        with pytest.raises(ImportError, match="'onnx'"):
-            est.export_onnx(tmp_path / "knife.onnx")
-    else:
-        assert est.export_onnx(tmp_path / "knife.onnx").stat().st_size > 1000
+    path = est.export_onnx(tmp_path / "knife.onnx")
+    onnx.checker.check_model(str(path))
+    net = cv2.dnn.readNetFromONNX(str(path))
+    net.setInput(np.stack([preprocess_image(im, PRE) for im in images]))
+    y = net.forward().astype(np.float64)
+    np.testing.assert_allclose(_norm(y), _norm(est(images)), rtol=0, atol=ATOL, err_msg="ONNX file via cv2.dnn")
 
 
 def test_bad_images(est):
@@ -197,6 +209,11 @@ def test_bad_checkpoints_and_options(model, tmp_path):
         KnifeEstimator(model, PRE, RANGES, device="cpu", precision="fp8")
     with pytest.raises(ValueError, match="batch_size_max=0"):
         KnifeEstimator(model, PRE, RANGES, device="cpu", batch_size_max=0)
+    with pytest.raises(ValueError, match="backend='onnxruntime'"):
+        KnifeEstimator(model, PRE, RANGES, device="cpu", backend="onnxruntime")
+    for kw, match in (({"precision": "bf16"}, "precision='bf16'"), ({"jit": True}, "jit=True")):
+        with pytest.raises(ValueError, match=match):
+            KnifeEstimator(model, PRE, RANGES, device="cpu", backend="opencv", **kw)
 
 
 def test_device_matches_cpu(device, model, ckpt, images):

@@ -87,6 +87,9 @@ class TrainConfig(Config):
         aug_brightness: max ± brightness shift on device, in units of the [0, 1] pixel range (0 = off).
         aug_contrast: max ± relative contrast change on device (0 = off).
         aug_noise: std of additive Gaussian pixel noise on device, [0, 1] units (0 = off).
+        aug_blur_px: max sigma of a Gaussian blur on device, in input pixels; each image gets a sigma drawn
+            uniformly in ``[0, aug_blur_px]`` (0 = off). It stands in for a camera more out of focus than the
+            rendered set (the images are already preprocessed, so it acts after the fixed low-pass and any LCN).
         grad_clip: max gradient norm (0 = off).
         eval_batch_size: images per evaluation batch (0 = auto: 1024 on CUDA, 128 on the CPU, where 1024-image
             batches ran 1.4× slower).
@@ -120,6 +123,7 @@ class TrainConfig(Config):
     aug_brightness: float = 0.0
     aug_contrast: float = 0.0
     aug_noise: float = 0.0
+    aug_blur_px: float = 0.0
     grad_clip: float = 0.0
     eval_batch_size: int = 0
     recalibrate_bn: int = 0
@@ -128,7 +132,7 @@ class TrainConfig(Config):
     @property
     def augments_on_device(self) -> bool:
         """Whether any of the on-device photometric augmentations is on."""
-        return self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0
+        return self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0 or self.aug_blur_px > 0
 
     def validate(self) -> None:
         super().validate()
@@ -145,6 +149,12 @@ class TrainConfig(Config):
         check(isinstance(v, int) and v >= 0, "eval_batch_size", v, "an int >= 0 (0 = auto)")
         check_positive("lr", self.lr)
         nonneg = ("weight_decay", "warmup_epochs", "aug_brightness", "aug_contrast", "aug_noise", "grad_clip")
+        check(
+            math.isfinite(self.aug_blur_px) and 0 <= self.aug_blur_px <= 8,
+            "aug_blur_px",
+            self.aug_blur_px,
+            "a finite sigma in [0, 8] input px (0 = off)",
+        )
         for name in (*nonneg, "cache_frozen_gb"):
             v = getattr(self, name)
             check(math.isfinite(v) and v >= 0, name, v, "a finite number >= 0")
@@ -409,7 +419,29 @@ def _augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.T
         u = u + cfg.aug_brightness * rnd(b, 1, 1, 1)
     if cfg.aug_noise > 0:
         u = u + cfg.aug_noise * torch.randn(u.shape, device=x.device, generator=gen)
+    if cfg.aug_blur_px > 0:
+        u = gaussian_blur_batch(u, cfg.aug_blur_px * torch.rand(b, device=x.device, generator=gen))
     return (u.clamp(0, 1) - mean) / std
+
+
+def gaussian_blur_batch(u: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Separable Gaussian blur of ``(B, C, H, W)`` with one sigma per image (``(B,)``, input px; 0 = unchanged).
+
+    Reflect-101 borders and a kernel of radius ``round(4 sigma)``, as ``scipy.ndimage.gaussian_filter`` with
+    ``mode="mirror"``, ``truncate=4``; the taps of each image are renormalized to sum to 1.
+    """
+    b, c, h, w = u.shape
+    r = max(1, int(4.0 * float(sigma.max()) + 0.5))
+    if r >= min(h, w):
+        raise ValueError(f"sigma max {float(sigma.max()):g}: kernel radius {r} must be < the image side {min(h, w)}")
+    t = torch.arange(-r, r + 1, device=u.device, dtype=u.dtype)
+    s = sigma.to(u.dtype).clamp_min(1e-6).view(b, 1)
+    k = torch.exp(-0.5 * (t / s) ** 2) * (t.abs() <= torch.floor(4.0 * s + 0.5))
+    k = (k / k.sum(1, keepdim=True)).repeat_interleave(c, 0)  # (B*C, 2r+1)
+    y = torch.nn.functional.pad(u.reshape(1, b * c, h, w), (r, r, r, r), mode="reflect")
+    y = torch.nn.functional.conv2d(y, k.view(b * c, 1, 1, -1), groups=b * c)
+    y = torch.nn.functional.conv2d(y, k.view(b * c, 1, -1, 1), groups=b * c)
+    return y.view(b, c, h, w)
 
 
 @torch.no_grad()

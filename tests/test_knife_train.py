@@ -138,9 +138,29 @@ def test_frozen_feature_cache_equals_running_the_frozen_blocks(toy_sets, tmp_pat
         if v.is_floating_point():
             torch.testing.assert_close(v, sb[k], rtol=1e-4, atol=1e-5, msg=k)
     # on-device augmentation or a cache bigger than the limit: the frozen blocks run every step
-    for name, kw in (("aug", {"aug_noise": 0.01}), ("big", {"cache_frozen_gb": 1e-9})):
+    for name, kw in (("aug", {"aug_noise": 0.01}), ("blur", {"aug_blur_px": 1.0}), ("big", {"cache_frozen_gb": 1e-9})):
         run = transfer(dataclasses.replace(cfg, epochs=1, **kw), src, tr, None, tmp_path / name, progress=False)
         assert run["cached_frozen_blocks"] == 0, name
+
+
+def test_gaussian_blur_batch_matches_scipy():
+    """One sigma per image (0 = unchanged) against scipy.ndimage.gaussian_filter (mirror border, truncate 4)."""
+    import scipy.ndimage
+
+    from knife_net._train import gaussian_blur_batch
+
+    u = torch.rand(3, 3, 40, 50, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    sigma = torch.tensor([0.0, 1.3, 2.5], dtype=torch.float64)
+    y = gaussian_blur_batch(u, sigma).numpy()
+    for i, s in enumerate(sigma.tolist()):
+        ref = [scipy.ndimage.gaussian_filter(c, s, mode="mirror", truncate=4.0) if s else c for c in u[i].numpy()]
+        np.testing.assert_allclose(y[i], np.stack(ref), rtol=0, atol=1e-12, err_msg=f"sigma {s}")
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), 9.0])
+def test_bad_aug_blur_named(bad):
+    with pytest.raises(ValueError, match="aug_blur_px"):
+        TrainConfig(aug_blur_px=bad).validate()
 
 
 def _reference_metrics(pred, true, span):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One GPU-machine session for every benchmark that needs a GPU. Install first (benchmarks/gpu_wheels.sh here, then
-# call 1 carrying .device/p1: `mkdir -p /tmp/w && cp .device/p1/* /tmp/w/`; call 2 carrying .device/p2:
+# calls 1 … N-1 carrying .device/pK: `mkdir -p /tmp/w && cp .device/pK/* /tmp/w/`; call N carrying .device/pN:
 #   bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh fd safety knife
 # and later calls on the warm machine: export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh envs tests
 # Steps (default all): tests kin fd safety knife envs. Each step is time-limited and never stops the others, and

@@ -160,7 +160,7 @@ def test_torchscript_export(est, images, tmp_path):
     assert meta["label_ranges"] == RANGES and meta["label_keys"] == ["dx_mm", "dz_mm", "dphi_deg"]
 
 
-def test_onnx_export(est, images, tmp_path):
+def test_onnx_export(model, est, images, tmp_path):
     """The exported file is valid ONNX and, run by OpenCV DNN, gives the reference labels."""
     import cv2
     import onnx
@@ -170,7 +170,7 @@ def test_onnx_export(est, images, tmp_path):
     net = cv2.dnn.readNetFromONNX(str(path))
     net.setInput(np.stack([preprocess_image(im, PRE) for im in images]))
     y = net.forward().astype(np.float64)
-    np.testing.assert_allclose(_norm(y), _norm(est(images)), rtol=0, atol=ATOL, err_msg="ONNX file via cv2.dnn")
+    np.testing.assert_allclose(_norm(y), _norm(_reference(model, images)), rtol=0, atol=ATOL, err_msg="ONNX via cv2")
 
 
 def test_bad_images(est):

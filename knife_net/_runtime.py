@@ -34,6 +34,7 @@ import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -167,8 +168,6 @@ class KnifeEstimator:
         if threads is not None:
             if not (isinstance(threads, int) and threads >= 1):
                 raise ValueError(f"threads={threads!r}: expected an int >= 1 or None")
-            import cv2
-
             torch.set_num_threads(threads)
             cv2.setNumThreads(threads)  # preprocessing, and the OpenCV DNN backend
             log.info("KnifeEstimator: torch.set_num_threads(%d), cv2.setNumThreads(%d)", threads, threads)
@@ -482,8 +481,6 @@ def _opencv_single_thread():
     (2-core AMD EPYC, 640×480 → 128 px, OpenCV DNN backend at 2 threads, side by side: frame p50 5.98 vs 7.03 ms,
     p95 7.29 vs 9.28 ms).
     """
-    import cv2
-
     n = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -520,8 +517,6 @@ def _onnx_bytes(core: nn.Module, input_shape: tuple[int, ...]) -> bytes:
 
 def _opencv_net(onnx: bytes) -> Any:
     """An OpenCV DNN net (CPU, OpenCV's own backend) of an ONNX model."""
-    import cv2
-
     try:
         net = cv2.dnn.readNetFromONNX(np.frombuffer(onnx, np.uint8))
     except cv2.error as e:

@@ -90,6 +90,11 @@ class TrainConfig(Config):
         aug_blur_px: max sigma of a Gaussian blur on device, in input pixels; each image gets a sigma drawn
             uniformly in ``[0, aug_blur_px]`` (0 = off). It stands in for a camera more out of focus than the
             rendered set (the images are already preprocessed, so it acts after the fixed low-pass and any LCN).
+        aug_blobs: max count of bright Gaussian blobs added to each training image on the device (0 = off); each
+            image gets a count drawn uniformly in ``[0, aug_blobs]``, centres uniform over the image, peak
+            amplitudes in [0.05, 0.3] and one sigma in [3, 4.5] input px (about a dot under plaster after the
+            low-pass). It stands in for plaster on more dots than the rendered set shows (an occlusion augmentation,
+            after the preprocessing like the others).
         grad_clip: max gradient norm (0 = off).
         eval_batch_size: images per evaluation batch (0 = auto: 1024 on CUDA, 128 on the CPU, where 1024-image
             batches ran 1.4× slower).
@@ -124,6 +129,7 @@ class TrainConfig(Config):
     aug_contrast: float = 0.0
     aug_noise: float = 0.0
     aug_blur_px: float = 0.0
+    aug_blobs: int = 0
     grad_clip: float = 0.0
     eval_batch_size: int = 0
     recalibrate_bn: int = 0
@@ -132,7 +138,10 @@ class TrainConfig(Config):
     @property
     def augments_on_device(self) -> bool:
         """Whether any of the on-device photometric augmentations is on."""
-        return self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0 or self.aug_blur_px > 0
+        return (
+            self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0 or self.aug_blur_px > 0
+            or self.aug_blobs > 0
+        )  # fmt: skip
 
     def validate(self) -> None:
         super().validate()
@@ -141,6 +150,12 @@ class TrainConfig(Config):
             "recalibrate_bn",
             self.recalibrate_bn,
             "an int >= 0 (batches; 0 = off)",
+        )
+        check(
+            isinstance(self.aug_blobs, int) and 0 <= self.aug_blobs <= 256,
+            "aug_blobs",
+            self.aug_blobs,
+            "an int in [0, 256] (blobs per image; 0 = off)",
         )
         for name in ("epochs", "batch_size", "eval_every", "num_workers"):
             v = getattr(self, name)
@@ -417,11 +432,33 @@ def _augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.T
         u = (u - 0.5) * (1 + cfg.aug_contrast * rnd(b, 1, 1, 1)) + 0.5
     if cfg.aug_brightness > 0:
         u = u + cfg.aug_brightness * rnd(b, 1, 1, 1)
+    if cfg.aug_blobs > 0:
+        u = u + bright_blobs(b, u.shape[-2], u.shape[-1], cfg.aug_blobs, gen, u.dtype)
     if cfg.aug_noise > 0:
         u = u + cfg.aug_noise * torch.randn(u.shape, device=x.device, generator=gen)
     if cfg.aug_blur_px > 0:
         u = gaussian_blur_batch(u, cfg.aug_blur_px * torch.rand(b, device=x.device, generator=gen))
     return (u.clamp(0, 1) - mean) / std
+
+
+def bright_blobs(
+    b: int, h: int, w: int, max_count: int, gen: torch.Generator, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """``(B, 1, H, W)`` images of bright Gaussian blobs on 0, drawn from ``gen`` (on its device).
+
+    Image ``i`` gets ``n_i`` blobs, ``n_i`` uniform in ``[0, max_count]``, at integer centres uniform over the image,
+    with peaks in [0.05, 0.3] and one sigma ``s_i`` in [3, 4.5] px: unit impulses blurred by
+    :func:`gaussian_blur_batch` and scaled by ``2 pi s_i^2`` (the inverse peak of a unit 2-D Gaussian).
+    """
+    dev = gen.device
+    rand = lambda *s: torch.rand(*s, device=dev, generator=gen)  # noqa: E731
+    n = torch.randint(0, max_count + 1, (b, 1), device=dev, generator=gen)
+    centre = torch.randint(0, h * w, (b, max_count), device=dev, generator=gen)
+    amp = (0.05 + 0.25 * rand(b, max_count)) * (torch.arange(max_count, device=dev) < n)
+    imp = torch.zeros(b, h * w, device=dev, dtype=dtype).scatter_add_(1, centre, amp.to(dtype))
+    sigma = 3.0 + 1.5 * rand(b)
+    blobs = gaussian_blur_batch(imp.view(b, 1, h, w), sigma.to(dtype))
+    return blobs * (2 * math.pi * sigma.to(dtype) ** 2).view(b, 1, 1, 1)
 
 
 def gaussian_blur_batch(u: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:

@@ -138,7 +138,10 @@ def test_frozen_feature_cache_equals_running_the_frozen_blocks(toy_sets, tmp_pat
         if v.is_floating_point():
             torch.testing.assert_close(v, sb[k], rtol=1e-4, atol=1e-5, msg=k)
     # on-device augmentation or a cache bigger than the limit: the frozen blocks run every step
-    for name, kw in (("aug", {"aug_noise": 0.01}), ("blur", {"aug_blur_px": 1.0}), ("big", {"cache_frozen_gb": 1e-9})):
+    for name, kw in (
+        ("aug", {"aug_noise": 0.01}), ("blur", {"aug_blur_px": 1.0}), ("blobs", {"aug_blobs": 4}),
+        ("big", {"cache_frozen_gb": 1e-9}),
+    ):  # fmt: skip
         run = transfer(dataclasses.replace(cfg, epochs=1, **kw), src, tr, None, tmp_path / name, progress=False)
         assert run["cached_frozen_blocks"] == 0, name
 
@@ -155,6 +158,38 @@ def test_gaussian_blur_batch_matches_scipy():
     for i, s in enumerate(sigma.tolist()):
         ref = [scipy.ndimage.gaussian_filter(c, s, mode="mirror", truncate=4.0) if s else c for c in u[i].numpy()]
         np.testing.assert_allclose(y[i], np.stack(ref), rtol=0, atol=1e-12, err_msg=f"sigma {s}")
+
+
+def test_bright_blobs_are_gaussians_of_the_stated_peaks_and_widths():
+    """Closed form: an interior blob is ``a exp(-r^2 / 2 s^2)`` with ``a`` in [0.05, 0.3] and ``s`` in [3, 4.5] px."""
+    from knife_net._train import bright_blobs
+
+    b, h, w = 400, 96, 96
+    img = bright_blobs(b, h, w, 1, torch.Generator().manual_seed(0), torch.float64).numpy()[:, 0]
+    yy, xx = np.mgrid[0:h, 0:w]
+    empty = checked = 0
+    for im in img:
+        if im.max() == 0:
+            empty += 1
+            continue
+        cy, cx = np.unravel_index(im.argmax(), im.shape)
+        if min(cy, cx, h - 1 - cy, w - 1 - cx) < 19:  # 4 sigma + 1 from every border: no reflected tail
+            continue
+        a = im[cy, cx]
+        s = np.sqrt(im.sum() / (2 * np.pi * a))  # mass of the sampled Gaussian: 2 pi s^2 a
+        ref = a * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * s**2))
+        np.testing.assert_allclose(im, ref, rtol=0, atol=1e-3 * a)  # kernel truncated at 4 sigma
+        assert 0.05 - 1e-9 <= a <= 0.3 + 1e-9 and 3.0 - 1e-3 <= s <= 4.5 + 1e-3, (a, s)
+        checked += 1
+    assert checked >= 20 and abs(empty / b - 0.5) < 0.1  # counts uniform in {0, 1}
+    many = bright_blobs(64, h, w, 12, torch.Generator().manual_seed(1))
+    assert many.shape == (64, 1, h, w) and many.min() >= 0 and (many.amax((1, 2, 3)) > 0).float().mean() > 0.8
+
+
+@pytest.mark.parametrize("bad", [-1, 257, 1.5])
+def test_bad_aug_blobs_named(bad):
+    with pytest.raises(ValueError, match="aug_blobs"):
+        TrainConfig(aug_blobs=bad).validate()
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("nan"), 9.0])

@@ -138,10 +138,8 @@ class TrainConfig(Config):
     @property
     def augments_on_device(self) -> bool:
         """Whether any of the on-device photometric augmentations is on."""
-        return (
-            self.aug_brightness > 0 or self.aug_contrast > 0 or self.aug_noise > 0 or self.aug_blur_px > 0
-            or self.aug_blobs > 0
-        )  # fmt: skip
+        on = (self.aug_brightness, self.aug_contrast, self.aug_noise, self.aug_blur_px, self.aug_blobs)
+        return any(v > 0 for v in on)
 
     def validate(self) -> None:
         super().validate()
@@ -456,9 +454,8 @@ def bright_blobs(
     centre = torch.randint(0, h * w, (b, max_count), device=dev, generator=gen)
     amp = (0.05 + 0.25 * rand(b, max_count)) * (torch.arange(max_count, device=dev) < n)
     imp = torch.zeros(b, h * w, device=dev, dtype=dtype).scatter_add_(1, centre, amp.to(dtype))
-    sigma = 3.0 + 1.5 * rand(b)
-    blobs = gaussian_blur_batch(imp.view(b, 1, h, w), sigma.to(dtype))
-    return blobs * (2 * math.pi * sigma.to(dtype) ** 2).view(b, 1, 1, 1)
+    sigma = (3.0 + 1.5 * rand(b)).to(dtype)
+    return gaussian_blur_batch(imp.view(b, 1, h, w), sigma) * (2 * math.pi * sigma**2).view(b, 1, 1, 1)
 
 
 def gaussian_blur_batch(u: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:

@@ -463,6 +463,7 @@ class KnifeSim:
         self._xfrc = np.zeros((nworld, self.mjm.nbody, 6), dtype=np.float32)
         self._rgb8: Any = None
         self._depth16: Any = None
+        self._graphs: dict[int, Any] = {}  # CUDA: steps per replay → Warp graph (None: capture failed, eager)
         self.last_settle_steps = 0
 
     # ------------------------------------------------------------------ physics
@@ -495,8 +496,7 @@ class KnifeSim:
         steps, prev, dq = 0, None, np.inf
         with wp.ScopedDevice(self.device.warp):
             while steps < max_steps:
-                for _ in range(check_every):
-                    mjw.step(self.m, self.d)
+                self._steps(check_every)
                 steps += check_every
                 q = self.d.qpos.numpy()
                 step = self.d.qvel.numpy() * _STEP_DT  # the last step's joint-angle change
@@ -525,6 +525,28 @@ class KnifeSim:
             mjw.camlight(self.m, self.d)
         self.last_settle_steps = steps
         return steps
+
+    def _steps(self, n: int) -> None:
+        """``n`` ``mjw.step`` calls; on CUDA replayed from one Warp graph per ``n``, recorded on first use.
+
+        The graph holds the addresses of the model and data arrays, which every other method writes in place.
+        """
+        mjw, wp = self._mjw, self._wp
+        graph = self._graphs.get(n) if self.device.is_cuda else None
+        if graph is not None:
+            wp.capture_launch(graph)
+            return
+        for _ in range(n):  # this call's steps (on CUDA also loading every module before the capture)
+            mjw.step(self.m, self.d)
+        if self.device.is_cuda and n not in self._graphs:
+            try:
+                with wp.ScopedCapture() as cap:  # recorded, not executed
+                    for _ in range(n):
+                        mjw.step(self.m, self.d)
+                self._graphs[n] = cap.graph
+            except Exception as e:  # e.g. a driver without stream capture: stay eager
+                log.warning("settle: CUDA graph capture failed (%s); stepping eagerly", e)
+                self._graphs[n] = None
 
     def ground_truth(self) -> np.ndarray:
         """``(B, 3)`` labels ``[dx_mm, dz_mm, dphi_deg]`` of the tip point of the mid-surface centreline."""

@@ -59,9 +59,14 @@ def test_elastica_rejects_bad_input():
         elastica_tip(100.0, EI, (0.0, float("nan")))
 
 
-@pytest.fixture(scope="module")
-def sim6():
-    return KnifeSim(KNIFE, CameraParams(), nworld=6, device="cpu", seed=1)
+@pytest.fixture(scope="module", params=["cpu", "cuda:0"])
+def sim6(request):
+    """Six worlds on the CPU, and on CUDA when a GPU is present (there ``settle`` replays a CUDA graph)."""
+    from cfw_learn import cuda_device_count
+
+    if request.param != "cpu" and cuda_device_count() == 0:
+        pytest.skip("no CUDA device on this machine")
+    return KnifeSim(KNIFE, CameraParams(), nworld=6, device=request.param, seed=1)
 
 
 def test_default_dataset_loads_cover_the_issue_ranges():

@@ -186,16 +186,20 @@ def test_bright_blobs_are_gaussians_of_the_stated_peaks_and_widths():
     assert many.shape == (64, 1, h, w) and many.min() >= 0 and (many.amax((1, 2, 3)) > 0).float().mean() > 0.8
 
 
-@pytest.mark.parametrize("bad", [-1, 257, 1.5])
-def test_bad_aug_blobs_named(bad):
-    with pytest.raises(ValueError, match="aug_blobs"):
-        TrainConfig(aug_blobs=bad).validate()
-
-
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), 9.0])
-def test_bad_aug_blur_named(bad):
-    with pytest.raises(ValueError, match="aug_blur_px"):
-        TrainConfig(aug_blur_px=bad).validate()
+@pytest.mark.parametrize(
+    "field, bad",
+    [
+        ("aug_blobs", -1),
+        ("aug_blobs", 257),
+        ("aug_blobs", 1.5),
+        ("aug_blur_px", -0.1),
+        ("aug_blur_px", float("nan")),
+        ("aug_blur_px", 9.0),
+    ],
+)
+def test_bad_augmentation_knob_named(field, bad):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: bad}).validate()
 
 
 def _reference_metrics(pred, true, span):

@@ -44,7 +44,6 @@ tight; it also has a little more margin in very stiff contact.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -618,9 +617,3 @@ class ComplianceController:
         state.steps += 1
         self._pd_reset.zero_()
         return q_new.clone()
-
-    def with_config(self, **changes) -> ComplianceController:
-        """A new controller with some config fields replaced (same model, worlds, device, dtype)."""
-        return ComplianceController(
-            self.model, dataclasses.replace(self.config, **changes), self.n_envs, self.device, self.dtype
-        )

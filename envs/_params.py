@@ -49,10 +49,6 @@ class ImpedanceSpace:
         safe = torch.where(span > 0, span, torch.ones_like(span))
         return torch.where(span > 0, 2.0 * (log_params - self.lo) / safe - 1.0, torch.zeros_like(log_params))
 
-    def clip_log(self, log_params: torch.Tensor) -> torch.Tensor:
-        """``log10`` parameters clipped into the bounds."""
-        return torch.maximum(torch.minimum(log_params, self.hi), self.lo)
-
     def check_log(self, log_params, name: str = "log_params") -> torch.Tensor:
         """Validate ``(B, 5)`` ``log10`` parameters (finite, within the bounds); returns them as a tensor.
 

@@ -664,10 +664,6 @@ class KnifeDataset(Dataset):
             raise _fail(self.root, f"depth/{self.ids[i]}.png cannot be decoded as uint16 single-channel")
         return img
 
-    def normalized_labels(self) -> np.ndarray:
-        """``(N, 3)`` float32 labels in ``[0, 1]`` space."""
-        return self.scaler.normalize(self.labels).astype(np.float32)
-
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         x = preprocess_image(self.read_rgb(i), self.preprocess)
         y = self.scaler.normalize(self.labels[i]).astype(np.float32)
@@ -714,10 +710,6 @@ class KnifeDataset(Dataset):
             for f in tqdm(futs, desc="load images", disable=not progress, leave=False):
                 f.result()
         return out
-
-    def load_float(self, workers: int | None = None) -> np.ndarray:
-        """All frames as ``preprocess_image`` returns them: float32 ``(N, 3, S, S)`` (4× the memory of uint8)."""
-        return normalize_uint8(torch.from_numpy(self.load_uint8(workers))).numpy()
 
 
 def normalize_uint8(x: torch.Tensor) -> torch.Tensor:

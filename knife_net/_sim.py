@@ -557,17 +557,6 @@ class KnifeSim:
         dphi = np.degrees(np.arctan2(R[:, 2, 0], R[:, 0, 0]))
         return np.stack([L - xpos[:, 0] * 1e3, xpos[:, 2] * 1e3, dphi], axis=1)
 
-    def centreline_mm(self) -> np.ndarray:
-        """``(B, N+2, 2)`` polyline ``(x, z)`` mm of the centreline: clamp edge, hinges, tip."""
-        xpos = self.d.xpos.numpy()
-        ids = [0] + [
-            mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_BODY, f"seg_{j}")
-            for j in range(1, self.knife.n_segments + 1)
-        ]
-        pts = xpos[:, ids + [self.tip_body]][:, :, [0, 2]] * 1e3
-        pts[:, 0] = 0.0
-        return pts
-
     # ------------------------------------------------------------------ appearance
     def randomize(self, params: RandomizationParams, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
         """Draw per-world appearance (colours, dots, smudges, light, camera jitter); returns per-world columns."""

@@ -106,10 +106,6 @@ class VoxelGrid:
         ijk = np.stack([v % nx, (v // nx) % ny, v // (nx * ny)], axis=-1)
         return np.asarray(self.origin) + (ijk + 0.5) * self.voxel_size
 
-    def contains_box(self, lo, hi) -> bool:
-        """True when the box ``[lo, hi]`` lies inside the grid."""
-        return bool(np.all(np.asarray(lo) >= self.origin) and np.all(np.asarray(hi) <= self.upper))
-
     def wp_params(self) -> tuple:
         """``(origin vec3, voxel_size, dims vec3i)`` for kernel launches."""
         return wp.vec3(*self.origin), float(self.voxel_size), wp.vec3i(*self.dims)

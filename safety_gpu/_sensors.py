@@ -96,11 +96,6 @@ class DepthCamera:
         """``T_world_cam`` as a ``(4, 4)`` float64 array."""
         return self._pose.copy()
 
-    def capture_times(self, t_end: float) -> np.ndarray:
-        """Capture times in ``[phase_s, t_end]``."""
-        n = int(math.floor((t_end - self.phase_s) * self.rate_hz + 1e-9)) + 1
-        return self.phase_s + np.arange(max(n, 0)) / self.rate_hz
-
 
 class BoxSet:
     """Boxes on a device: centres, world-from-box rotations and half extents."""

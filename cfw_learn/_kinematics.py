@@ -83,7 +83,7 @@ def _fk_kernel(precision: str):
 
     fk_jacobian.__name__ = f"fk_jacobian_{precision}"
     fk_jacobian.__qualname__ = fk_jacobian.__name__
-    return wp.kernel(fk_jacobian, module="unique"), mat44, vec3
+    return wp.kernel(fk_jacobian, module="unique", enable_backward=False), mat44, vec3
 
 
 class Kinematics:

@@ -239,7 +239,7 @@ def _fd_kernel(precision: str, with_terms: bool):
     forward_dynamics.__name__ = name
     forward_dynamics.__qualname__ = name
     types = {"vec3": vec3, "mat33": mat33, "mat44": mat44, "mat66": mat66}
-    return wp.kernel(forward_dynamics, module="unique"), types
+    return wp.kernel(forward_dynamics, module="unique", enable_backward=False), types
 
 
 def _inertia33(value, name: str) -> np.ndarray:

@@ -25,6 +25,7 @@ from ._grid import Occupancy
 from ._swept import I_KCUR, I_KEND, NO_INDEX, TrajectorySweep
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 H_DYN, H_STATIC, H_COUNT = range(3)
 N_HITS = 4

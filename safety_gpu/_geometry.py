@@ -17,6 +17,7 @@ import numpy as np
 from cfw_learn import Device, resolve_device, warp_module
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 

@@ -28,6 +28,7 @@ from ._camera import Intrinsics, check_pose
 from ._geometry import WorldCapsules, point_segment_dist2
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
 COUNTERS: tuple[str, ...] = (
@@ -339,7 +340,7 @@ def _points_kernel(self_filter: bool):
 
     name = f"voxelize_points_{'self' if self_filter else 'plain'}"
     voxelize_points_kernel.__name__ = voxelize_points_kernel.__qualname__ = name
-    return wp.kernel(voxelize_points_kernel, module="unique")
+    return wp.kernel(voxelize_points_kernel, module="unique", enable_backward=False)
 
 
 def _self_args(self_capsules: WorldCapsules | None, self_row: int, margin: float, device: str) -> list:
@@ -468,7 +469,7 @@ def _depth_kernel(is_uint16: bool, self_filter: bool):
 
     name = f"voxelize_depth_{'u16' if is_uint16 else 'f32'}_{'self' if self_filter else 'plain'}"
     voxelize_depth_kernel.__name__ = voxelize_depth_kernel.__qualname__ = name
-    return wp.kernel(voxelize_depth_kernel, module="unique")
+    return wp.kernel(voxelize_depth_kernel, module="unique", enable_backward=False)
 
 
 def depth_array(depth, intrinsics: Intrinsics, device: str) -> wp.array:

@@ -38,6 +38,7 @@ from ._swept import (
 )
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
 

@@ -32,6 +32,7 @@ from ._geometry import RASTER_EPS, WorldCapsules, cube_hits_capsule
 from ._grid import VoxelGrid
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
 _FRAME_TOOL0 = FRAMES.index("tool0")
@@ -415,7 +416,7 @@ def _raster_kernel(mode: str):
                                 head_out[v] = r
 
     raster_kernel.__name__ = raster_kernel.__qualname__ = f"raster_{mode}"
-    return wp.kernel(raster_kernel, module="unique")
+    return wp.kernel(raster_kernel, module="unique", enable_backward=False)
 
 
 class InstanceLayout:

@@ -20,6 +20,7 @@ from ._camera import Intrinsics, check_pose
 from ._geometry import WorldCapsules, ray_box, ray_capsule
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 
 @dataclass(frozen=True)

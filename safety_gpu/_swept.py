@@ -25,6 +25,7 @@ from ._grid import VoxelGrid, decode_bits
 from ._robot_volume import InstanceLayout, RobotVolume, raster_launch, sweep_instances
 
 wp = warp_module()
+wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
 FORMULAS = ("thesis", "iso")

@@ -20,7 +20,9 @@ for s in $steps; do
     kin) timeout 90 python3 benchmarks/kinematics.py --device cuda --sizes 1 1000 65536 1048576 \
              --out "$OUT/bench_kinematics_cuda.json" 2>&1 | tail -8 ;;
     fd) timeout 170 python3 benchmarks/forward_dynamics.py --device cuda --out "$OUT" 2>&1 | tail -30 ;;
-    safety) timeout 170 python3 -m train.cli safety bench --device cuda --set baseline_cycles=30 --out /tmp/safety_bench --json \
+    # case a is the CPU one (10⁴ cycles of ~6 ms, more than this step's limit; docs/BENCHMARKS.md has it from the CPU)
+    safety) timeout 170 python3 -m train.cli safety bench --device cuda --set 'cases=[b, c]' --set baseline_cycles=30 \
+             --out /tmp/safety_bench --json \
              > "$OUT/safety_bench.json" 2> "$OUT/safety_bench.log"; tail -5 "$OUT/safety_bench.log" ;;
     knife) timeout 200 python3 benchmarks/knife.py --device cuda --skip-cpu --sim --calls 300 --warmup 30 --min-s 0.5 \
              --out "$OUT/knife_bench.json" 2> "$OUT/knife_bench.log"; grep -v "it/s" "$OUT/knife_bench.log" | tail -25 ;;

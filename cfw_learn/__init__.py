@@ -66,6 +66,7 @@ from ._sketch import SCENE_FORMAT, Scene, SketchBox, box_from_points, load_scene
 from ._spatial import (
     as_tensor,
     axis_angle_to_matrix,
+    eigh,
     invert_transform,
     make_transform,
     matrix_to_axis_angle,
@@ -102,6 +103,7 @@ __all__ = [
     "atomic_write_text",
     "axis_angle_to_matrix",
     "cuda_device_count",
+    "eigh",
     "invert_transform",
     "load_kr10",
     "make_transform",

@@ -25,7 +25,33 @@ __all__ = [
     "pose7_to_matrix",
     "matrix_to_pose7",
     "pose_error",
+    "eigh",
 ]
+
+# cuSOLVER's batched symmetric eigensolver (cusolverDnXsyevBatched, which torch uses for small matrices) fails with
+# CUSOLVER_STATUS_INTERNAL_ERROR / INVALID_VALUE above an undocumented batch size of about 32k (seen on an H100 at
+# 65 536 3×3 matrices; mujocolab/mjlab#732 reports the same limit), so CUDA batches go through it in chunks.
+EIGH_CHUNK = 16384
+
+
+def eigh(A: torch.Tensor, *, eigenvectors: bool = True, chunk: int | None = None):
+    """``torch.linalg.eigh`` (or ``eigvalsh`` when ``eigenvectors=False``) of a ``(..., n, n)`` batch, chunked.
+
+    ``chunk`` matrices per call (default ``EIGH_CHUNK`` on CUDA, one call elsewhere); the result is that of one call.
+    """
+    fn = torch.linalg.eigh if eigenvectors else torch.linalg.eigvalsh
+    if chunk is None:
+        chunk = EIGH_CHUNK if A.device.type == "cuda" else 0
+    if chunk < 0:
+        raise ValueError(f"chunk must be >= 0 matrices (0: one call), got {chunk}")
+    flat = A.reshape(-1, *A.shape[-2:])
+    if chunk == 0 or flat.shape[0] <= chunk:
+        return fn(A)
+    parts = [fn(c) for c in flat.split(chunk)]
+    if not eigenvectors:
+        return torch.cat(parts).reshape(A.shape[:-1])
+    return (torch.cat([p[0] for p in parts]).reshape(A.shape[:-1]), torch.cat([p[1] for p in parts]).reshape(A.shape))
+
 
 _SMALL = 1e-6  # |sin(theta/2)| below which the axis-angle series expansion is used
 

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from cfw_learn import Config, Device, RobotModel, check, load_kr10, pose_error, resolve_device
+from cfw_learn import Config, Device, RobotModel, check, eigh, load_kr10, pose_error, resolve_device
 
 from ._forward_dynamics import DEFAULT_LINK_INERTIA, DEFAULT_LINK_MASS, ForwardDynamics, virtual_model
 
@@ -227,7 +227,7 @@ def damped_pinv(J: torch.Tensor, threshold: float, lam: float) -> torch.Tensor:
     ``λ² = (1 − (σ_min/threshold)²) lam²`` below ``threshold`` and 0 above it (Nakamura–Hanafusa /
     Maciejewski), so it is the exact inverse away from singularities.
     """
-    ev, V = torch.linalg.eigh(J @ J.mT)  # σ_i², ascending
+    ev, V = eigh(J @ J.mT)  # σ_i², ascending
     ev = ev.clamp_min(0.0)
     s2 = ev[..., :1]
     lam2 = torch.where(s2 < threshold**2, (1.0 - s2 / threshold**2) * lam**2, torch.zeros_like(s2))
@@ -372,7 +372,7 @@ class ComplianceController:
         if inertia is not None:
             t = self._per_env(inertia, "inertia", (3, 3), n)
             sym = torch.allclose(t, t.mT, atol=1e-12)
-            if not sym or bool((torch.linalg.eigvalsh(t)[:, 0] <= 0).any()):
+            if not sym or bool((eigh(t, eigenvectors=False)[:, 0] <= 0).any()):
                 raise ValueError(f"inertia must be symmetric positive definite (kg·m²), got {t.tolist()}")
             self.inertia[ids] = t
             self._inertia_inv[ids] = torch.linalg.inv(t)

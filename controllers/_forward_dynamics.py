@@ -29,7 +29,7 @@ from functools import cache
 import numpy as np
 import torch
 
-from cfw_learn import Device, Inertial, Kinematics, RobotModel, Tool, resolve_device, warp_module
+from cfw_learn import Device, Inertial, Kinematics, RobotModel, Tool, eigh, resolve_device, warp_module
 
 __all__ = [
     "DEFAULT_LINK_INERTIA",
@@ -385,7 +385,7 @@ class ForwardDynamics:
         I = self._tensor(self.ee_inertia if ee_inertia is None else ee_inertia, "ee_inertia", (3, 3), B)  # noqa: E741
         if bool((m <= 0).any()):
             raise ValueError(f"ee_mass must be > 0 kg, got min {m.min().item()}")
-        if not torch.allclose(I, I.mT) or bool((torch.linalg.eigvalsh(I)[:, 0] <= 0).any()):
+        if not torch.allclose(I, I.mT) or bool((eigh(I, eigenvectors=False)[:, 0] <= 0).any()):
             raise ValueError("ee_inertia must be symmetric positive definite (kg·m²) in every world")
         return m, I
 

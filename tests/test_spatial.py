@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from cfw_learn import (
     axis_angle_to_matrix,
+    eigh,
     invert_transform,
     make_transform,
     matrix_to_axis_angle,
@@ -129,3 +130,27 @@ def test_bad_shapes_raise(fn, arg, match):
 def test_pose_error_bad_frame():
     with pytest.raises(ValueError, match="frame"):
         pose_error(np.eye(4), np.eye(4), frame="tool")
+
+
+def test_eigh_chunked_matches_numpy():
+    """Chunked eigh/eigvalsh (any chunk, any leading shape) equals numpy's per-matrix LAPACK result to 1e-10."""
+    a = RNG.normal(size=(2, 25, 4, 4))
+    A = torch.as_tensor(a @ np.swapaxes(a, -1, -2))
+    w_ref, v_ref = np.linalg.eigh(A.numpy())
+    for chunk in (0, 7, 50, 1000):
+        w, V = eigh(A, chunk=chunk)
+        assert w.shape == (2, 25, 4) and V.shape == (2, 25, 4, 4)
+        np.testing.assert_allclose(w.numpy(), w_ref, atol=1e-10)
+        np.testing.assert_allclose((V @ torch.diag_embed(w) @ V.mT).numpy(), A.numpy(), atol=1e-10)
+        np.testing.assert_allclose(np.abs(np.sum(V.numpy() * v_ref, -2)), 1.0, atol=1e-8)  # same vectors up to sign
+        np.testing.assert_allclose(eigh(A, eigenvectors=False, chunk=chunk).numpy(), w_ref, atol=1e-10)
+    with pytest.raises(ValueError, match="chunk"):
+        eigh(A, chunk=-1)
+
+
+def test_eigvalsh_large_batch_on_device(device):
+    """65 536 3×3 matrices in one call: on CUDA this is above cuSOLVER's batched limit and must still work."""
+    a = RNG.normal(size=(65536, 3, 3))
+    A = a @ np.swapaxes(a, -1, -2)
+    w = eigh(torch.as_tensor(A, device=device.torch), eigenvectors=False)
+    np.testing.assert_allclose(w.cpu().numpy(), np.linalg.eigvalsh(A), rtol=1e-9, atol=1e-9)

@@ -46,7 +46,7 @@ def solve_ik(volume: RobotVolume, T_target: np.ndarray, q_seed: np.ndarray, iter
     q = np.array(q_seed, dtype=np.float64)
     Tt = torch.as_tensor(T_target, dtype=torch.float64)
     for _ in range(iters):
-        F, J = volume.kin.fk_jacobian(q)
+        F, J = (t.cpu() for t in volume.kin.fk_jacobian(q))  # setup: host arithmetic on any device
         e = pose_error(F[_TCP], Tt, frame="base").numpy()
         if np.abs(e).max() < tol:
             break
@@ -69,7 +69,7 @@ def lin_path(volume: RobotVolume, start_xyz, end_xyz, q_seed, step: float) -> np
     length = float(np.linalg.norm(end - start))
     if not (np.isfinite(length) and length > step > 0):
         raise ValueError(f"lin path from {start} to {end} must be longer than path_step_m = {step}")
-    F = volume.kin.fk(np.asarray(q_seed, float)).numpy()[_TCP]
+    F = volume.kin.fk(np.asarray(q_seed, float)).cpu().numpy()[_TCP]
     z = np.array([0.0, 0.0, np.sign(F[2, 2]) or 1.0])
     x = F[:3, 0] - z * (F[:3, 0] @ z)
     x /= np.linalg.norm(x)

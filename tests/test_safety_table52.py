@@ -52,3 +52,15 @@ def test_stop_distance_is_the_exact_surface_gap():
     tool = exp.volume.names.index("tool")
     tcp_y, face_y, radius = exp.sweep.ee[0][1], b.center[1] + b.half_size[1], exp.volume.radius[tool]
     np.testing.assert_allclose(d[tool], tcp_y - radius - face_y, atol=1e-5, err_msg="tool side to the box face")
+
+
+def test_table52_on_device(device):
+    """The whole experiment (IK, sweep, rendering, monitor) on CUDA lands where the CPU run does (CPU skipped:
+    test_table52_bars is that run)."""
+    if not device.is_cuda:
+        pytest.skip("the CPU run is test_table52_bars")
+    cfg = Table52Config(speed_scales=(1.0, 3.0), camera_width=160, camera_height=120)
+    cpu, gpu = reproduce_table52(cfg, "cpu"), reproduce_table52(cfg, device)
+    assert [r["detected"] for r in gpu["rows"]] == [True, True], gpu["table"]
+    np.testing.assert_allclose(gpu["stop_distance_cm"], cpu["stop_distance_cm"], atol=0.5,
+                               err_msg="a stop more than 5 mm from the CPU run's")  # fmt: skip

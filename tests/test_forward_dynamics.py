@@ -154,14 +154,18 @@ def test_mass_matrix_positive_definite_at_singularities(q):
     np.testing.assert_allclose(qdd.numpy()[None], ref, rtol=1e-8, atol=0, err_msg="q̈ at an exact singularity")
 
 
-def test_device(device, vmodel, states):
-    """Same kernel on each available device (cuda skipped without a GPU)."""
+def test_device(device, vmodel, states, reference):
+    """The kernel on each available device (cuda skipped without a GPU) against MuJoCo, at the CPU float64 bar.
+
+    Not bit-for-bit against the CPU build: nvcc contracts to FMA, and the H100 result differs from the CPU one
+    by up to 2e-11 relative (measured 2026-12-21), well inside TOL_F64.
+    """
     q, qd, F = (a[:512] for a in states)
-    ref = ForwardDynamics(vmodel, "cpu")(q, qd, F).numpy()
     t = [torch.tensor(a, device=device.torch) for a in (q, qd, F)]
     out = ForwardDynamics(vmodel, device)(*t)
-    assert out.device == device.torch
-    np.testing.assert_array_less(rel_err(out.cpu().numpy(), ref), 1e-12, err_msg=f"{device} vs cpu")
+    assert out.device == device.torch and out.dtype == torch.float64
+    err = rel_err(out.cpu().numpy(), reference[0][:512])
+    np.testing.assert_array_less(err, TOL_F64, err_msg=f"{device} q̈ vs MuJoCo: max {err.max():.2e}")
 
 
 def test_unbatched_and_one_shot(vmodel, states):

@@ -32,7 +32,7 @@ import math
 import numpy as np
 import torch
 
-from cfw_learn import Device, RobotModel, quat_to_matrix, warp_module
+from cfw_learn import Device, RobotModel, quat_to_matrix, warp_module, warp_stream_from_torch
 
 from ._config import ContactEnvConfig
 
@@ -146,15 +146,21 @@ class MujocoPlant:
         if not self.device.is_cuda:
             self._mjw.step(self.m, self.d)
             return
-        stream = wp.stream_from_torch(torch.cuda.current_stream(self.device.torch))
-        with wp.ScopedStream(stream):
+        with wp.ScopedStream(warp_stream_from_torch(device=self.device)):
             if self._graph is None:
                 self._mjw.step(self.m, self.d)  # this substep's step; loads the modules before capturing
-                with wp.ScopedCapture() as cap:  # recorded, not executed
-                    self._mjw.step(self.m, self.d)
-                self._graph = cap.graph
+                try:
+                    with wp.ScopedCapture() as cap:  # recorded, not executed
+                        self._mjw.step(self.m, self.d)
+                    self._graph = cap.graph
+                except RuntimeError as e:  # pragma: no cover - depends on the CUDA stack
+                    log.warning("MuJoCo Warp graph capture failed (%s): stepping eagerly", e)
+                    self._graph = False
                 return
-            wp.capture_launch(self._graph)
+            if self._graph is False:
+                self._mjw.step(self.m, self.d)
+            else:
+                wp.capture_launch(self._graph)
 
     # -- environment -----------------------------------------------------------------------------------
     def _write_env(self, K: torch.Tensor, mask: torch.Tensor) -> None:

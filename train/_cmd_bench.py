@@ -163,20 +163,27 @@ def bench_envs(cfg: BenchEnvsConfig, ctx: RunContext) -> dict:
     for name, n in tqdm(jobs, desc="bench envs", disable=ctx.json, leave=False):
         if n <= 0:
             continue
-        if name == "analytic vector":
-            rows.append({"row": name, **_time_vector(base, n, steps, warm, dev, False)})
-            if cuda and cfg.cuda_graph:
-                rows.append({"row": "analytic graph", **_time_vector(base, n, steps, warm, dev, True)})
-        elif name == "python loop":
-            rows.append({"row": name, **_time_loop(base, n, steps, warm)})
-        elif name == "mujoco vector":
-            rows.append({"row": name, **_time_vector(mj, n, steps, warm, dev, False)})
-        else:
-            rows.append({"row": name, **_time_mujoco_c(mj, n, steps)})
+        try:
+            if name == "analytic vector":
+                rows.append({"row": name, **_time_vector(base, n, steps, warm, dev, False)})
+                if cuda and cfg.cuda_graph:
+                    log.info("%s: %s", name, rows[-1])
+                    name = "analytic graph"
+                    rows.append({"row": name, **_time_vector(base, n, steps, warm, dev, True)})
+            elif name == "python loop":
+                rows.append({"row": name, **_time_loop(base, n, steps, warm)})
+            elif name == "mujoco vector":
+                rows.append({"row": name, **_time_vector(mj, n, steps, warm, dev, False)})
+            else:
+                rows.append({"row": name, **_time_mujoco_c(mj, n, steps)})
+        except Exception as e:  # noqa: BLE001 - one failing row must not lose the others' numbers
+            log.exception("%s at %d worlds failed", name, n)
+            rows.append({"row": name, "worlds": n, "error": f"{type(e).__name__}: {e}"})
         log.info("%s: %s", name, rows[-1])
     lines = ["| row | worlds | env-steps/s | CUDA graph |", "|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['row']} | {r['worlds']} | {r['env_steps_per_s']:,.0f} | {r.get('cuda_graph', '')} |")
+        rate = f"{r['env_steps_per_s']:,.0f}" if "env_steps_per_s" in r else f"failed: {r['error']}"
+        lines.append(f"| {r['row']} | {r['worlds']} | {rate} | {r.get('cuda_graph', '')} |")
     table = "\n".join(lines) + "\n"
     atomic_write_text(ctx.path("bench_envs.md"), table)
     device_name = torch.cuda.get_device_name(dev.torch) if cuda else f"CPU ({os.cpu_count()} threads)"

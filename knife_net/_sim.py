@@ -41,7 +41,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from cfw_learn import Config, axis_angle_to_matrix, quat_to_matrix, resolve_device, warp_module
+from cfw_learn import Config, axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, resolve_device, warp_module
 
 log = logging.getLogger(__name__)
 
@@ -223,15 +223,10 @@ def look_at_rotation(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
-def _quat_from_mat(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
-    return q
-
-
 def _mj_cam_quat(T_mount_cam: np.ndarray) -> np.ndarray:
-    """MuJoCo camera quaternion (camera looks along −z, y up) from the OpenCV pose."""
-    return _quat_from_mat(T_mount_cam[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
+    """MuJoCo camera quaternion(s) ``[w x y z]`` (camera looks along −z, y up) from OpenCV pose(s) ``(..., 4, 4)``."""
+    q = matrix_to_quat(T_mount_cam[..., :3, :3] @ np.diag([1.0, -1.0, -1.0]))  # [x y z w]
+    return q[..., [3, 0, 1, 2]]
 
 
 def dot_layout(knife: KnifeParams) -> np.ndarray:
@@ -564,20 +559,21 @@ class KnifeSim:
         rng = self.rng if rng is None else rng
         B, nd = self.nworld, len(self.dot_ids)
         u = lambda r, size=B: rng.uniform(r[0], r[1], size)  # noqa: E731
-        rgba = np.repeat(self._base["geom_rgba"][None].astype(np.float64), B, axis=0)
-        size = np.repeat(self._base["geom_size"][None].astype(np.float64), B, axis=0)
+        # float32 buffers (what the model holds); every value is computed in float64 and rounded once on store
+        rgba = np.repeat(self._base["geom_rgba"][None].astype(np.float32), B, axis=0)
+        size = np.repeat(self._base["geom_size"][None].astype(np.float32), B, axis=0)
         grey = u(params.blade_grey)
         blade = np.clip(grey[:, None] + rng.uniform(-params.tint, params.tint, (B, 3)), 0, 1)
         rgba[:, self.blade_ids, :3] = blade[:, None]
         contrast = u(params.dot_contrast)
         dot_col = blade * (1.0 - contrast[:, None])
-        rgba[:, self.dot_ids, :3] = dot_col[:, None]
         frac = u(params.smudge_frac)
         n_smudge = np.round(frac * nd).astype(int)
         plaster = np.clip(rng.uniform(0.75, 0.92, (B, 1)) + rng.uniform(-0.03, 0.03, (B, 3)), 0, 1)
-        for w in range(B):
-            hide = rng.choice(nd, size=n_smudge[w], replace=False)
-            rgba[w, self.dot_ids[hide], :3] = plaster[w]
+        hidden = np.zeros((B, nd), bool)
+        for w in range(B):  # one draw per world, in world order (the seeded stream of every dataset)
+            hidden[w, rng.choice(nd, size=n_smudge[w], replace=False)] = True
+        rgba[:, self.dot_ids, :3] = np.where(hidden[..., None], plaster[:, None], dot_col[:, None])
         scale = u(params.dot_scale)
         size[:, self.dot_ids, 0] *= scale[:, None]
         rgba[:, self.background_id, :3] = np.clip(
@@ -601,14 +597,10 @@ class KnifeSim:
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         ang = rng.uniform(-params.cam_rot_jitter_deg, params.cam_rot_jitter_deg, B)
         R_jitter = axis_angle_to_matrix(axis * np.radians(ang)[:, None])
-        cam_pos = np.zeros((B, 1, 3))
-        cam_quat = np.zeros((B, 1, 4))
-        for w in range(B):
-            T = self.T_mount_cam_nominal.copy()
-            T[:3, :3] = R_jitter[w] @ T[:3, :3]
-            T[:3, 3] += dp[w] * 1e-3
-            cam_pos[w, 0] = T[:3, 3]
-            cam_quat[w, 0] = _mj_cam_quat(T)
+        T = np.repeat(self.T_mount_cam_nominal[None], B, axis=0)
+        T[:, :3, :3] = R_jitter @ T[:, :3, :3]
+        T[:, :3, 3] += dp * 1e-3
+        cam_pos, cam_quat = T[:, None, :3, 3], _mj_cam_quat(T)[:, None]
         self._assign(rgba=rgba, size=size, lpos=lpos[:, None], ldir=ldir[:, None], diffuse=diffuse[:, None],
                      ambient=ambient[:, None], cam_pos=cam_pos, cam_quat=cam_quat)  # fmt: skip
         return {

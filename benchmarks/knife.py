@@ -186,12 +186,15 @@ def bench_cuda(model, pre, ranges, args, frame: np.ndarray, dev) -> list[dict[st
     return rows
 
 
-def bench_sim(args) -> dict[str, Any]:
+def bench_sim(args) -> list[dict[str, Any]]:
+    """``knife_net.sim_throughput`` once per ``--sim-workers`` count (default: the CPU's cores on CPU; 1 and 4 on
+    CUDA, where the host-side stages, not the GPU, bound one process)."""
     dev = resolve_device(args.device)
     # On CUDA the OpenCV augmentation (a CPU post-process, ~0.3 ms/image, reported in the stages) would cap the
     # rate at the host; the simulator + renderer figure is physics + render + device→host copy.
-    return knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda,
-                                    workers=1 if dev.is_cuda else (os.cpu_count() or 1))  # fmt: skip
+    counts = args.sim_workers or ([1, 4] if dev.is_cuda else [os.cpu_count() or 1])
+    return [knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda, workers=w)
+            for w in counts]  # fmt: skip
 
 
 def _print_row(row: dict[str, Any]) -> None:
@@ -265,6 +268,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--min-s", type=float, default=1.0, help="minimum seconds per throughput row")
     ap.add_argument("--skip-cpu", action="store_true", help="only the CUDA rows (and preprocessing)")
     ap.add_argument("--sim", action="store_true", help="also run knife_net.sim_throughput")
+    ap.add_argument("--sim-workers", type=int, nargs="+", default=None, help="worker processes of the sim rows")
     ap.add_argument("--quick", action="store_true", help="smoke run: 30 calls, small batches")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_knife.json"))
     args = ap.parse_args(argv)
@@ -304,8 +308,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     if dev.is_cuda:
         result["rows"] += bench_cuda(model, pre, ranges, args, frame, dev)
     if args.sim:
-        result["sim"] = bench_sim(args)
-        print("sim", json.dumps(result["sim"]), file=sys.stderr)
+        result["sim_runs"] = bench_sim(args)
+        result["sim"] = max(result["sim_runs"], key=lambda r: r["images_per_s"])
+        for r in result["sim_runs"]:
+            print("sim", json.dumps(r), file=sys.stderr)
     result["summary"] = summarize(result["rows"], result.get("sim"))
     result["loadavg_start_end"] = [load0, os.getloadavg()]
     result["wall_s"] = time.perf_counter() - t0

@@ -312,7 +312,8 @@ def sim_throughput(
 
     Args:
         device: ``cpu``/``cuda``/``auto``/``None``.
-        n_images: images of the end-to-end run (default 2048 on CPU, 64 Ki on CUDA; ``quick``: 256 / 16 Ki).
+        n_images: images of the end-to-end run (default 2048 on CPU, 64 Ki per worker on CUDA; ``quick``: 256 /
+            16 Ki per worker).
         workers: processes of the end-to-end run.
         batch_worlds: worlds per batch (default 64 on CPU, 4096 on CUDA).
         frames_per_state: renders per settled state.
@@ -333,7 +334,8 @@ def sim_throughput(
     cam = CameraParams()
     cam = dataclasses.replace(cam, width=width or cam.width, height=height or cam.height)
     if n_images is None:
-        n_images = (16384 if quick else 65536) if cuda else (256 if quick else 2048)
+        # on CUDA, four chunks per worker: the steady state, not the drain of queues filled during start-up
+        n_images = (16384 if quick else 65536) * workers if cuda else (256 if quick else 2048)
     if not (isinstance(n_images, int) and n_images >= 1):
         raise ValueError(f"n_images must be an int >= 1, got {n_images!r}")
     job = _Job(

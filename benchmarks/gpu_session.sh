@@ -26,7 +26,7 @@ for s in $steps; do
     safety) timeout 170 python3 -m train.cli safety bench --device cuda --set 'cases=[b, c]' --set baseline_cycles=30 \
              --out /tmp/safety_bench --json \
              > "$OUT/safety_bench.json" 2> "$OUT/safety_bench.log"; tail -5 "$OUT/safety_bench.log" ;;
-    knife) timeout 200 python3 benchmarks/knife.py --device cuda --skip-cpu --sim --calls 300 --warmup 30 --min-s 0.5 \
+    knife) timeout 320 python3 benchmarks/knife.py --device cuda --skip-cpu --sim --calls 300 --warmup 30 --min-s 0.5 \
              --out "$OUT/knife_bench.json" 2> "$OUT/knife_bench.log"; grep -v "it/s" "$OUT/knife_bench.log" | tail -25 ;;
     envs) timeout 300 python3 -m train.cli bench envs --device cuda --out /tmp/envs_bench --json \
              > "$OUT/envs_bench.json" 2> "$OUT/envs_bench.log"; tail -5 "$OUT/envs_bench.log" ;;

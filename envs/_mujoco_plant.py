@@ -138,15 +138,24 @@ class MujocoPlant:
         self._m_p = cfg.mujoco.plate_mass
         self.ctrl.copy_(self.q_from.to(self.ctrl.dtype))
         self._graph = None
+        self._stream = None
         self._wp = wp
 
     def _physics_step(self) -> None:
-        """One ``mjw.step`` (replayed from a Warp CUDA graph on the GPU, on torch's stream)."""
+        """One ``mjw.step`` (replayed from a Warp CUDA graph on the GPU, on the plant's own stream).
+
+        The plant steps on its own torch/Warp stream, joined to and from torch's current stream: Warp cannot
+        capture on torch's default (legacy) stream ("Warp error: unknown stream" from ``wp.ScopedCapture``).
+        """
         wp = self._wp
         if not self.device.is_cuda:
             self._mjw.step(self.m, self.d)
             return
-        with wp.ScopedStream(warp_stream_from_torch(device=self.device)):
+        cur = torch.cuda.current_stream(self.device.torch)
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(self.device.torch)
+        self._stream.wait_stream(cur)
+        with torch.cuda.stream(self._stream), wp.ScopedStream(warp_stream_from_torch(self._stream)):
             if self._graph is None:
                 self._mjw.step(self.m, self.d)  # this substep's step; loads the modules before capturing
                 try:
@@ -156,11 +165,11 @@ class MujocoPlant:
                 except RuntimeError as e:  # pragma: no cover - depends on the CUDA stack
                     log.warning("MuJoCo Warp graph capture failed (%s): stepping eagerly", e)
                     self._graph = False
-                return
-            if self._graph is False:
+            elif self._graph is False:
                 self._mjw.step(self.m, self.d)
             else:
                 wp.capture_launch(self._graph)
+        cur.wait_stream(self._stream)
 
     # -- environment -----------------------------------------------------------------------------------
     def _write_env(self, K: torch.Tensor, mask: torch.Tensor) -> None:

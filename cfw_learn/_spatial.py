@@ -26,6 +26,8 @@ __all__ = [
     "matrix_to_pose7",
     "pose_error",
     "eigh",
+    "mm",
+    "mv",
 ]
 
 # cuSOLVER's batched symmetric eigensolver (cusolverDnXsyevBatched, which torch uses for small matrices) fails with
@@ -51,6 +53,25 @@ def eigh(A: torch.Tensor, *, eigenvectors: bool = True, chunk: int | None = None
     if not eigenvectors:
         return torch.cat(parts).reshape(A.shape[:-1])
     return (torch.cat([p[0] for p in parts]).reshape(A.shape[:-1]), torch.cat([p[1] for p in parts]).reshape(A.shape))
+
+
+def mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Batched small matrix-vector product ``A (..., m, n) @ x (..., n) → (..., m)``.
+
+    On CUDA a broadcast multiply and sum: cuBLAS runs a million 3×3 or 6×6 products as batched GEMM/GEMV kernels
+    at ~60–370 µs each, which made up 56 % of the analytic env step at 2²⁰ worlds on an H200. On the CPU the
+    matmul is the faster one (5× at 65 536 worlds).
+    """
+    if A.is_cuda:
+        return (A * x[..., None, :]).sum(-1)
+    return (A @ x[..., None])[..., 0]
+
+
+def mm(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Batched small matrix product ``A (..., m, k) @ B (..., k, n)`` (elementwise on CUDA, see :func:`mv`)."""
+    if A.is_cuda:
+        return (A[..., :, :, None] * B[..., None, :, :]).sum(-2)
+    return A @ B
 
 
 _SMALL = 1e-6  # |sin(theta/2)| below which the axis-angle series expansion is used
@@ -117,7 +138,7 @@ def invert_transform(T) -> torch.Tensor:
     Rt = T[..., :3, :3].transpose(-1, -2)
     out = torch.zeros_like(T)
     out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
+    out[..., :3, 3] = -mv(Rt, T[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
 
@@ -274,10 +295,10 @@ def pose_error(T_base_e, T_base_t, frame: str = "e") -> torch.Tensor:
     Tt = Tt.to(Te.dtype)
     Re = Te[..., :3, :3]
     Ret = Re.transpose(-1, -2)
-    dR = Ret @ Tt[..., :3, :3]
-    dp = (Ret @ (Tt[..., :3, 3:4] - Te[..., :3, 3:4]))[..., 0]
+    dR = mm(Ret, Tt[..., :3, :3])
+    dp = mv(Ret, Tt[..., :3, 3] - Te[..., :3, 3])
     dr = _quat_to_rotvec(_matrix_to_quat_t(dR))
     if frame == "base":
-        dp = (Re @ dp[..., None])[..., 0]
-        dr = (Re @ dr[..., None])[..., 0]
+        dp = mv(Re, dp)
+        dr = mv(Re, dr)
     return torch.cat([dp, dr], -1)

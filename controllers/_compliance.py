@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from cfw_learn import Config, Device, RobotModel, check, eigh, load_kr10, pose_error, resolve_device
+from cfw_learn import Config, Device, RobotModel, check, eigh, load_kr10, mm, mv, pose_error, resolve_device
 
 from ._forward_dynamics import DEFAULT_LINK_INERTIA, DEFAULT_LINK_MASS, ForwardDynamics, virtual_model
 
@@ -227,16 +227,16 @@ def damped_pinv(J: torch.Tensor, threshold: float, lam: float) -> torch.Tensor:
     ``λ² = (1 − (σ_min/threshold)²) lam²`` below ``threshold`` and 0 above it (Nakamura–Hanafusa /
     Maciejewski), so it is the exact inverse away from singularities.
     """
-    ev, V = eigh(J @ J.mT)  # σ_i², ascending
+    ev, V = eigh(mm(J, J.mT))  # σ_i², ascending
     ev = ev.clamp_min(0.0)
     s2 = ev[..., :1]
     lam2 = torch.where(s2 < threshold**2, (1.0 - s2 / threshold**2) * lam**2, torch.zeros_like(s2))
-    return J.mT @ (V / (ev + lam2)[..., None, :]) @ V.mT
+    return mm(mm(J.mT, V / (ev + lam2)[..., None, :]), V.mT)
 
 
 def _rot6(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``[R a; R b]`` for 6-vectors ``w = [a; b]``."""
-    return torch.cat([(R @ w[..., :3, None])[..., 0], (R @ w[..., 3:, None])[..., 0]], -1)
+    return torch.cat([mv(R, w[..., :3]), mv(R, w[..., 3:])], -1)
 
 
 class _Cycle:
@@ -473,7 +473,7 @@ class ComplianceController:
         T = frames[:, -1]
         R = T[:, :3, :3]
         if cfg.mapping == "fd":
-            twist = (J @ u[..., None])[..., 0]
+            twist = mv(J, u)
         else:
             twist = u
         if cfg.gains_frame == "tool":
@@ -495,13 +495,13 @@ class ComplianceController:
             return (lambda v: v), qdd
         # Jacobian mapping: Ẍ = I_r⁻¹ F_ctrl (base axes), q̇ = J⁺ Ẋ.
         acc_lin = F_base[:, :3] / self.mass[:, None]
-        Iinv_base = R @ self._inertia_inv @ R.mT
-        acc_rot = (Iinv_base @ F_base[:, 3:, None])[..., 0]
+        Iinv_base = mm(mm(R, self._inertia_inv), R.mT)
+        acc_rot = mv(Iinv_base, F_base[:, 3:])
         udot = torch.cat([acc_lin, acc_rot], -1)
         if cfg.joint_damping > 0:
             udot = udot - cfg.joint_damping * u
         Jp = damped_pinv(J, cfg.dls_threshold, cfg.dls_lambda)
-        return (lambda v: (Jp @ v[..., None])[..., 0]), udot
+        return (lambda v: mv(Jp, v)), udot
 
     def integrate(self, deriv, x: torch.Tensor, u: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """One virtual step of ``ẋ = qdot_of(u), u̇ = f(x, u)`` with the configured scheme."""
@@ -543,7 +543,7 @@ class ComplianceController:
             b = ~torch.isfinite(t).reshape(self.n_envs, -1).all(-1)
             if t.shape[1:] == (4, 4):
                 R = torch.nan_to_num(t[:, :3, :3])
-                ortho = (R.mT @ R - torch.eye(3, dtype=t.dtype, device=t.device)).abs().amax((-1, -2))
+                ortho = (mm(R.mT, R) - torch.eye(3, dtype=t.dtype, device=t.device)).abs().amax((-1, -2))
                 row = (torch.nan_to_num(t[:, 3]) - self._eye4[3]).abs().amax(-1)
                 b = b | (ortho > 1e-5) | (row > 1e-9)
             why[name] = b
@@ -599,7 +599,7 @@ class ComplianceController:
             u = torch.where(at_hi | at_lo, 0.0, u)
         else:
             J0 = cyc.first["J"]
-            u = torch.where(limited[:, None], (J0 @ ((q_new - q0) / cfg.cycle)[..., None])[..., 0], u)
+            u = torch.where(limited[:, None], mv(J0, (q_new - q0) / cfg.cycle), u)
         nonfinite = ~(torch.isfinite(q_new).all(-1) & torch.isfinite(u).all(-1))
         if cfg.on_bad_input == "raise" and bool(nonfinite.any()):
             log.warning("non-finite virtual state in worlds %s: holding them", torch.nonzero(nonfinite)[:, 0].tolist())

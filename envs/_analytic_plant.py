@@ -34,6 +34,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from cfw_learn import mv
 from controllers import ContactParams, DiscreteLTI, StateSpace
 
 from ._config import ContactEnvConfig
@@ -207,7 +208,7 @@ class AnalyticPlant:
         G1, G2 = self.G[:, 0], self.G[:, 1]
         for j in range(n):
             u = self.u_prev[:, None] + j * du
-            x = (self.Phi @ x[..., None])[..., 0] + G1 * u + G2 * du
+            x = mv(self.Phi, x) + G1 * u + G2 * du
             out[:, j, 0] = self.K_s * (x[:, 0] - x[:, 2])
         self.x.copy_(x)
         self.u_prev.copy_(x_cmd)

@@ -22,7 +22,7 @@ import math
 
 import torch
 
-from cfw_learn import Device, load_kr10, resolve_device
+from cfw_learn import Device, load_kr10, mv, resolve_device
 from controllers import Q_TOOL_DOWN, ButterworthLowpass, ComplianceConfig, ComplianceController, ComplianceGains
 
 from . import _rng
@@ -293,10 +293,10 @@ class ContactBatch:
         # The plant runs the previous command: T_base_tcp is the pose at the start of this step.
         p = s.T_base_tcp[:, :3, 3]
         d = p - self.X_d[:, :3, 3]
-        dn = d @ self.normal
+        dn = mv(d, self.normal)
         self.path_err.copy_((d - dn[:, None] * self.normal).norm(dim=-1))
-        self.v_n.copy_(s.twist[:, :3] @ self.normal)
-        x_cmd = (p - self.p0) @ self.normal
+        self.v_n.copy_(mv(s.twist[:, :3], self.normal))
+        x_cmd = mv(p - self.p0, self.normal)
         self.plant.step(x_cmd, self.F_samples, s)
         self._sense()
         return self._score(F_d)

@@ -16,6 +16,8 @@ from cfw_learn import (
     matrix_to_pose7,
     matrix_to_quat,
     matrix_to_rpy,
+    mm,
+    mv,
     pose7_to_matrix,
     pose_error,
     quat_to_matrix,
@@ -154,3 +156,15 @@ def test_eigvalsh_large_batch_on_device(device):
     A = a @ np.swapaxes(a, -1, -2)
     w = eigh(torch.as_tensor(A, device=device.torch), eigenvectors=False)
     np.testing.assert_allclose(w.cpu().numpy(), np.linalg.eigvalsh(A), rtol=1e-9, atol=1e-9)
+
+
+def test_small_products_match_numpy_on_device(device):
+    """mv/mm (elementwise on CUDA, matmul on CPU) equal numpy's matmul to 1e-12 for 3×3, 6×6 and 4×3 shapes."""
+    for m, k, n in ((3, 3, 3), (6, 6, 6), (4, 3, 2)):
+        a, b, x = RNG.normal(size=(500, m, k)), RNG.normal(size=(500, k, n)), RNG.normal(size=(500, k))
+        A, B, X = (torch.as_tensor(v, device=device.torch) for v in (a, b, x))
+        np.testing.assert_allclose(mm(A, B).cpu().numpy(), a @ b, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(mv(A, X).cpu().numpy(), (a @ x[..., None])[..., 0], rtol=0, atol=1e-12)
+    v = torch.as_tensor(RNG.normal(size=(7, 3)), device=device.torch)
+    w = torch.as_tensor(RNG.normal(size=3), device=device.torch)
+    np.testing.assert_allclose(mv(v, w).cpu().numpy(), v.cpu().numpy() @ w.cpu().numpy(), rtol=0, atol=1e-12)

@@ -187,12 +187,15 @@ def bench_cuda(model, pre, ranges, args, frame: np.ndarray, dev) -> list[dict[st
 
 
 def bench_sim(args) -> list[dict[str, Any]]:
-    """``knife_net.sim_throughput`` once per ``--sim-workers`` count (default: the CPU's cores on CPU; 1 and 4 on
-    CUDA, where the host-side stages, not the GPU, bound one process)."""
+    """``knife_net.sim_throughput`` once per ``--sim-workers`` count (default: the CPU's cores on CPU, 1 on CUDA).
+
+    On CUDA more processes do not help: on the H200, 4 workers gave 8 700 images/s against 19 500 for one, the
+    parent's unpickling of 220 MB batches from the queues being the bound.
+    """
     dev = resolve_device(args.device)
     # On CUDA the OpenCV augmentation (a CPU post-process, ~0.3 ms/image, reported in the stages) would cap the
     # rate at the host; the simulator + renderer figure is physics + render + device→host copy.
-    counts = args.sim_workers or ([1, 4] if dev.is_cuda else [os.cpu_count() or 1])
+    counts = args.sim_workers or ([1] if dev.is_cuda else [os.cpu_count() or 1])
     return [knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda, workers=w)
             for w in counts]  # fmt: skip
 

@@ -4,7 +4,7 @@ Public API only; internals live in ``_``-prefixed modules.
 """
 
 from ._config import Config, check, check_positive
-from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module, warp_stream_from_torch
+from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module
 from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from ._kinematics import Kinematics
 from ._mocap_sim import (
@@ -121,7 +121,6 @@ __all__ = [
     "resolve_device",
     "rpy_to_matrix",
     "warp_module",
-    "warp_stream_from_torch",
     "HoleRecording",
     "ICPResult",
     "LinePenResult",

@@ -121,24 +121,3 @@ def resolve_device(spec: str | Device | None = None) -> Device:
 def warp_module():
     """The initialized ``warp`` module (quiet, initialized once)."""
     return _warp()
-
-
-_TORCH_STREAMS: dict[tuple[str, int], object] = {}
-
-
-def warp_stream_from_torch(stream: torch.cuda.Stream | None = None, device: Device | None = None):
-    """A ``wp.Stream`` for a torch CUDA stream (default: the device's current one), one per stream, kept alive.
-
-    ``wp.stream_from_torch`` registers the handle with Warp and each wrapper unregisters it when it is collected;
-    a fresh wrapper per call can leave a handle unregistered while a live wrapper still uses it (``Warp error:
-    unknown stream`` from ``wp.ScopedCapture``, seen on an H100). Caching one wrapper per handle avoids that.
-    """
-    if stream is None:
-        if device is None or not device.is_cuda:
-            raise ValueError(f"device = {device}: expected a CUDA Device when no stream is given")
-        stream = torch.cuda.current_stream(device.torch)
-    key = (str(stream.device), int(stream.cuda_stream))
-    ws = _TORCH_STREAMS.get(key)
-    if ws is None:
-        ws = _TORCH_STREAMS[key] = _warp().stream_from_torch(stream)
-    return ws

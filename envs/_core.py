@@ -385,7 +385,7 @@ class ContactBatch:
         """
         if not self.device.is_cuda or self.cfg.plant != "analytic":
             return False
-        from cfw_learn import warp_module, warp_stream_from_torch
+        from cfw_learn import warp_module
 
         wp = warp_module()
         self._g_action = torch.zeros(self.B, self.space.dim, **self.tk)
@@ -408,7 +408,7 @@ class ContactBatch:
         self._capturing = True  # inside the graph the gains are written every step (no host decisions)
         side = torch.cuda.Stream(self.device.torch)
         side.wait_stream(torch.cuda.current_stream(self.device.torch))
-        with torch.cuda.stream(side), wp.ScopedStream(warp_stream_from_torch(side)):
+        with torch.cuda.stream(side), wp.ScopedStream(wp.stream_from_torch(side)):
             for _ in range(2):
                 body()
         torch.cuda.current_stream(self.device.torch).wait_stream(side)
@@ -416,7 +416,7 @@ class ContactBatch:
         try:
             with torch.cuda.graph(g):
                 # sync_enter=False: joining Warp's previous (uncaptured) stream from inside a capture is CUDA error 905
-                with wp.ScopedStream(warp_stream_from_torch(device=self.device), sync_enter=False):
+                with wp.ScopedStream(wp.stream_from_torch(self.device.torch), sync_enter=False):
                     self._g_out = body()
         except RuntimeError as e:  # pragma: no cover - depends on the CUDA stack
             log.warning("CUDA graph capture failed (%s): stepping eagerly", e)

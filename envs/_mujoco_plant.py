@@ -32,7 +32,7 @@ import math
 import numpy as np
 import torch
 
-from cfw_learn import Device, RobotModel, quat_to_matrix, warp_module, warp_stream_from_torch
+from cfw_learn import Device, RobotModel, quat_to_matrix, warp_module
 
 from ._config import ContactEnvConfig
 
@@ -154,8 +154,9 @@ class MujocoPlant:
         cur = torch.cuda.current_stream(self.device.torch)
         if self._stream is None:
             self._stream = torch.cuda.Stream(self.device.torch)
+            self._wp_stream = wp.stream_from_torch(self._stream)  # one wrapper, kept with the stream
         self._stream.wait_stream(cur)
-        with torch.cuda.stream(self._stream), wp.ScopedStream(warp_stream_from_torch(self._stream)):
+        with torch.cuda.stream(self._stream), wp.ScopedStream(self._wp_stream):
             if self._graph is None:
                 self._mjw.step(self.m, self.d)  # this substep's step; loads the modules before capturing
                 try:

@@ -458,6 +458,7 @@ class KnifeSim:
         self._xfrc = np.zeros((nworld, self.mjm.nbody, 6), dtype=np.float32)
         self._rgb8: Any = None
         self._depth16: Any = None
+        self._pinned: Any = None
         self._graphs: dict[int, Any] = {}  # CUDA: steps per replay → Warp graph (None: capture failed, eager)
         self.last_settle_steps = 0
 
@@ -643,10 +644,17 @@ class KnifeSim:
                 inputs=[self.rc.rgb_data, self.rc.depth_data, 1e3],
                 outputs=[self._rgb8, self._depth16],
             )
-            rgb = self._rgb8.numpy().reshape(B, H, W, 3)
-            depth = self._depth16.numpy().reshape(B, H, W)
-        if not self.device.is_cuda:  # CPU .numpy() is a view of the Warp buffer that the next render overwrites
-            rgb, depth = rgb.copy(), depth.copy()
+            src = (self._rgb8, self._depth16)
+            if self.device.is_cuda:  # DMA into pinned staging (a pageable copy goes through the driver's staging)
+                if self._pinned is None:
+                    self._pinned = tuple(wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in src)
+                for host, dev in zip(self._pinned, src, strict=True):
+                    wp.copy(host, dev)
+                wp.synchronize_device(self.device.warp)
+                src = self._pinned
+            # .numpy() of a CPU array is a view of the buffer that the next render overwrites: hand out copies
+            rgb = src[0].numpy().reshape(B, H, W, 3).copy()
+            depth = src[1].numpy().reshape(B, H, W).copy()
         return rgb, depth
 
     def render_device(self) -> None:

@@ -555,7 +555,21 @@ class KnifeSim:
 
     # ------------------------------------------------------------------ appearance
     def randomize(self, params: RandomizationParams, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
-        """Draw per-world appearance (colours, dots, smudges, light, camera jitter); returns per-world columns."""
+        """Draw per-world appearance (colours, dots, smudges, light, camera jitter) and apply it to the model.
+
+        Returns the per-world columns. Same as :meth:`draw_appearance` followed by :meth:`apply_appearance`.
+        """
+        fields, cols = self.draw_appearance(params, rng)
+        self.apply_appearance(fields)
+        return cols
+
+    def draw_appearance(
+        self, params: RandomizationParams, rng: np.random.Generator | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The host half of :meth:`randomize`: the model fields to write and the per-world columns.
+
+        Touches neither the model nor the device, so it can run in a thread while the previous frame renders.
+        """
         params.validate()
         rng = self.rng if rng is None else rng
         B, nd = self.nworld, len(self.dot_ids)
@@ -602,13 +616,17 @@ class KnifeSim:
         T[:, :3, :3] = R_jitter @ T[:, :3, :3]
         T[:, :3, 3] += dp * 1e-3
         cam_pos, cam_quat = T[:, None, :3, 3], _mj_cam_quat(T)[:, None]
-        self._assign(rgba=rgba, size=size, lpos=lpos[:, None], ldir=ldir[:, None], diffuse=diffuse[:, None],
-                     ambient=ambient[:, None], cam_pos=cam_pos, cam_quat=cam_quat)  # fmt: skip
-        return {
+        fields = {"rgba": rgba, "size": size, "lpos": lpos[:, None], "ldir": ldir[:, None], "diffuse": diffuse[:, None],
+                  "ambient": ambient[:, None], "cam_pos": cam_pos, "cam_quat": cam_quat}  # fmt: skip
+        return fields, {
             "blade_grey": grey, "dot_contrast": contrast, "dot_scale": scale, "smudge_frac": n_smudge / max(nd, 1),
             "light_diffuse": diffuse.mean(1), "light_ambient": ambient[:, 0], "light_elev_deg": np.degrees(elev),
             "cam_dx_mm": dp[:, 0], "cam_dy_mm": dp[:, 1], "cam_dz_mm": dp[:, 2], "cam_rot_deg": ang,
         }  # fmt: skip
+
+    def apply_appearance(self, fields: dict[str, np.ndarray]) -> None:
+        """Write :meth:`draw_appearance`'s fields to the model (host→device) and update cameras and lights."""
+        self._assign(**fields)
 
     def _assign(self, *, rgba, size, lpos, ldir, diffuse, ambient, cam_pos, cam_quat) -> None:
         f32 = np.float32

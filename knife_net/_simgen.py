@@ -9,6 +9,7 @@ one core and holds the GIL, so processes (not threads) are what uses the cores. 
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import logging
@@ -162,7 +163,8 @@ def _run_chunks(
 
     Chunk ``k`` draws loads and appearance from ``default_rng([seed, k])`` and the image augmentation from its own
     stream ``default_rng([seed, k, 1])`` (so the augmentation could run elsewhere without changing the output; an
-    augmentation thread overlapping the render was tried and gave no measurable gain on the 2-core CPU).
+    augmentation thread overlapping the render was tried and gave no measurable gain on the 2-core CPU). The next
+    frame's appearance is drawn in a thread while the current one renders (``rng`` is used in the same order).
     """
     from ._augment import augment_images, augment_profile
 
@@ -170,38 +172,43 @@ def _run_chunks(
     B = job.nworld
     sim = sim or KnifeSim(job.knife, job.camera, nworld=B, device=job.device, seed=job.seed)
     clock = _StageClock(timer, sim.device.is_cuda)
-    for k in chunks:
-        rng = np.random.default_rng([job.seed, k])
-        rng_aug = np.random.default_rng([job.seed, k, 1])
-        start = k * B
-        n = min(B, job.n_states - start)
-        with clock("physics"):
-            loads = sample_loads(job.knife, B, rng, phi_max_deg=job.phi_max_deg, moment_frac=job.moment_frac)
-            sim.reset_state()
-            sim.set_loads(loads["force_n"], loads["moment_nm"])
-            sim.settle()
-            labels = sim.ground_truth()
-        for frame in range(job.frames_per_state):
-            with clock("randomize"):
-                cols = sim.randomize(rand, rng)
-            with clock("render"):
-                rgb, depth = sim.render()
-            if job.augment:
-                with clock("augment"):
-                    rgb, acols = augment_images(rgb, aug, rng_aug)
-                cols.update(acols)
-            cols.update({c: loads[c] for c in ("alpha", "beta_deg", "mu")})
-            cols["force_n"] = np.hypot(loads["force_n"][:, 0], loads["force_n"][:, 1])
-            cols["moment_nm"] = loads["moment_nm"]
-            cols["frame"] = np.full(B, frame)
-            cols["settle_steps"] = np.full(B, sim.last_settle_steps)
-            yield {
-                "rgb": rgb[:n],
-                "depth": depth[:n],
-                "labels": labels[:n].copy(),
-                "state_ids": np.arange(start, start + n, dtype=np.int64) + job.state_offset,
-                "params": {c: np.asarray(v)[:n] for c, v in cols.items()},
-            }
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="knife-draw") as pool:
+        for k in chunks:
+            rng = np.random.default_rng([job.seed, k])
+            rng_aug = np.random.default_rng([job.seed, k, 1])
+            start = k * B
+            n = min(B, job.n_states - start)
+            with clock("physics"):
+                loads = sample_loads(job.knife, B, rng, phi_max_deg=job.phi_max_deg, moment_frac=job.moment_frac)
+                sim.reset_state()
+                sim.set_loads(loads["force_n"], loads["moment_nm"])
+                sim.settle()
+                labels = sim.ground_truth()
+            draw = pool.submit(sim.draw_appearance, rand, rng)
+            for frame in range(job.frames_per_state):
+                with clock("randomize"):
+                    fields, cols = draw.result()
+                    sim.apply_appearance(fields)
+                if frame + 1 < job.frames_per_state:  # the next frame's draws overlap this render (same stream order)
+                    draw = pool.submit(sim.draw_appearance, rand, rng)
+                with clock("render"):
+                    rgb, depth = sim.render()
+                if job.augment:
+                    with clock("augment"):
+                        rgb, acols = augment_images(rgb, aug, rng_aug)
+                    cols.update(acols)
+                cols.update({c: loads[c] for c in ("alpha", "beta_deg", "mu")})
+                cols["force_n"] = np.hypot(loads["force_n"][:, 0], loads["force_n"][:, 1])
+                cols["moment_nm"] = loads["moment_nm"]
+                cols["frame"] = np.full(B, frame)
+                cols["settle_steps"] = np.full(B, sim.last_settle_steps)
+                yield {
+                    "rgb": rgb[:n],
+                    "depth": depth[:n],
+                    "labels": labels[:n].copy(),
+                    "state_ids": np.arange(start, start + n, dtype=np.int64) + job.state_offset,
+                    "params": {c: np.asarray(v)[:n] for c, v in cols.items()},
+                }
 
 
 class _StageClock:

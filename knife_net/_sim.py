@@ -566,7 +566,7 @@ class KnifeSim:
     def draw_appearance(
         self, params: RandomizationParams, rng: np.random.Generator | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """The host half of :meth:`randomize`: the model fields to write and the per-world columns.
+        """The host half of :meth:`randomize`: the model fields to write (by name) and the per-world columns.
 
         Touches neither the model nor the device, so it can run in a thread while the previous frame renders.
         """
@@ -616,8 +616,9 @@ class KnifeSim:
         T[:, :3, :3] = R_jitter @ T[:, :3, :3]
         T[:, :3, 3] += dp * 1e-3
         cam_pos, cam_quat = T[:, None, :3, 3], _mj_cam_quat(T)[:, None]
-        fields = {"rgba": rgba, "size": size, "lpos": lpos[:, None], "ldir": ldir[:, None], "diffuse": diffuse[:, None],
-                  "ambient": ambient[:, None], "cam_pos": cam_pos, "cam_quat": cam_quat}  # fmt: skip
+        fields = {"geom_rgba": rgba, "geom_size": size, "light_pos": lpos[:, None], "light_dir": ldir[:, None],
+                  "light_diffuse": diffuse[:, None], "light_ambient": ambient[:, None], "cam_pos": cam_pos,
+                  "cam_quat": cam_quat}  # fmt: skip
         return fields, {
             "blade_grey": grey, "dot_contrast": contrast, "dot_scale": scale, "smudge_frac": n_smudge / max(nd, 1),
             "light_diffuse": diffuse.mean(1), "light_ambient": ambient[:, 0], "light_elev_deg": np.degrees(elev),
@@ -625,19 +626,9 @@ class KnifeSim:
         }  # fmt: skip
 
     def apply_appearance(self, fields: dict[str, np.ndarray]) -> None:
-        """Write :meth:`draw_appearance`'s fields to the model (host→device) and update cameras and lights."""
-        self._assign(**fields)
-
-    def _assign(self, *, rgba, size, lpos, ldir, diffuse, ambient, cam_pos, cam_quat) -> None:
-        f32 = np.float32
-        self.m.geom_rgba.assign(rgba.astype(f32))
-        self.m.geom_size.assign(size.astype(f32))
-        self.m.light_pos.assign(lpos.astype(f32))
-        self.m.light_dir.assign(ldir.astype(f32))
-        self.m.light_diffuse.assign(diffuse.astype(f32))
-        self.m.light_ambient.assign(ambient.astype(f32))
-        self.m.cam_pos.assign(cam_pos.astype(f32))
-        self.m.cam_quat.assign(cam_quat.astype(f32))
+        """Write :meth:`draw_appearance`'s fields (keyed by model field) to the model and update cameras and lights."""
+        for name, value in fields.items():
+            getattr(self.m, name).assign(value.astype(np.float32, copy=False))
         with self._wp.ScopedDevice(self.device.warp):
             self._mjw.camlight(self.m, self.d)
 

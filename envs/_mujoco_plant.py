@@ -138,7 +138,9 @@ class MujocoPlant:
         self._m_p = cfg.mujoco.plate_mass
         self.ctrl.copy_(self.q_from.to(self.ctrl.dtype))
         self._graph = None
-        self._stream = None
+        if device.is_cuda:  # the plant's own stream and its one Warp wrapper (see _physics_step)
+            self._stream = torch.cuda.Stream(device.torch)
+            self._wp_stream = wp.stream_from_torch(self._stream)
         self._wp = wp
 
     def _physics_step(self) -> None:
@@ -152,9 +154,6 @@ class MujocoPlant:
             self._mjw.step(self.m, self.d)
             return
         cur = torch.cuda.current_stream(self.device.torch)
-        if self._stream is None:
-            self._stream = torch.cuda.Stream(self.device.torch)
-            self._wp_stream = wp.stream_from_torch(self._stream)  # one wrapper, kept with the stream
         self._stream.wait_stream(cur)
         with torch.cuda.stream(self._stream), wp.ScopedStream(self._wp_stream):
             if self._graph is None:

@@ -16,7 +16,7 @@ for s in $steps; do
   case $s in
     tests) timeout 300 python3 -m pytest -q -p no:cacheprovider tests/test_kinematics.py tests/test_device.py tests/test_spatial.py \
              tests/test_forward_dynamics.py tests/test_compliance.py tests/test_safety_grid.py tests/test_safety_collision.py \
-             tests/test_safety_table52.py tests/test_envs_api.py tests/test_knife_runtime.py tests/test_knife_sim.py \
+             tests/test_safety_table52.py tests/test_envs_api.py tests/test_knife_runtime.py tests/test_knife_preprocess.py tests/test_knife_sim.py \
              -k "device or cuda or mujoco" 2>&1 | tail -30 \
              | tee "$OUT/pytest_cuda.txt" ;;
     kin) timeout 90 python3 benchmarks/kinematics.py --device cuda --sizes 1 1000 65536 1048576 \

@@ -12,8 +12,10 @@ Rows, all in one process, side by side with their baselines:
   TorchScript-frozen, channels-last), ``torch_eager`` (BN folded, channels-last), ``eager_nchw_unfused`` (the plain
   model). Goal: p95 ≤ 10 ms with 2 threads, preprocessing included.
 - ``preprocess``: OpenCV preprocessing alone (latency of one frame, throughput of a batch; CPU op).
-- ``cuda`` (when a GPU is present): batch 1 median, CUDA graph vs eager, input from the host (H2D + D2H + sync
-  included) and already on the device (goal ≤ 1 ms); throughput at batch 256/1024/4096 with the preprocessed
+- ``cuda`` (when a GPU is present): batch 1 median, CUDA graph vs eager: a 640×480 frame preprocessed on the GPU
+  inside the graph (``frame_640x480``, the CUDA default) and by OpenCV on the host (``frame_640x480_host_pre``),
+  the preprocessed input from the host (H2D + D2H + sync included) and already on the device (goal ≤ 1 ms);
+  throughput at batch 256/1024/4096 with the preprocessed
   input already on the device, fp32 / bf16 / fp16, graph and eager (goal ≥ 20 000 images/s).
 - ``sim`` (``--sim``): ``knife_net.sim_throughput(...)``: simulator + renderer images/s.
 
@@ -150,21 +152,23 @@ def bench_cuda(model, pre, ranges, args, frame: np.ndarray, dev) -> list[dict[st
     x1_dev = torch.from_numpy(x1_host).to(dev.torch)
     for graph in (True, False):
         est = KnifeEstimator(model, pre, ranges, device=dev, cuda_graph=graph, batch_size_max=max(args.batches))
+        host_pre = KnifeEstimator(model, pre, ranges, device=dev, cuda_graph=graph, device_preprocess=False)
         name = "graph" if graph else "eager"
         cases = (
             ("frame_640x480", lambda est=est: est(frame)),
+            ("frame_640x480_host_pre", lambda est=host_pre: est(frame)),
             ("host_preprocessed", lambda est=est: est.predict_preprocessed(x1_host)),
             ("device_preprocessed", lambda est=est: (est.predict_tensor(x1_dev), sync())),
         )
         for what, fn in cases:
             r = _latency(fn, args.calls, args.warmup)
             row = {"section": "cuda", "variant": f"fp32_{name}", "input": what, "batch": 1, **r}
-            if graph and what == "host_preprocessed":
+            if graph and what in ("host_preprocessed", "frame_640x480"):
                 row["goal"] = f"median <= {GOAL_GPU_MEDIAN_MS} ms"
                 row["ok"] = r["p50_ms"] <= GOAL_GPU_MEDIAN_MS
             rows.append(row)
             _print_row(row)
-        del est
+        del est, host_pre
     for precision in args.precisions:
         for graph in (True, False) if precision == "fp32" else (True,):
             est = KnifeEstimator(
@@ -228,6 +232,10 @@ def summarize(rows: list[dict[str, Any]], sim: dict[str, Any] | None = None) -> 
         out.append(row)
     for r in pick(section="preprocess", variant="preprocess_image"):
         out.append({"row": "OpenCV preprocessing 640×480 → input (p50)", "value": f"{r['p50_ms']:.2f} ms"})
+    for r in pick(section="cuda", batch=1, input="frame_640x480"):
+        if "ok" in r:
+            out.append({"row": f"CUDA batch 1, 640×480 frame preprocessed on the GPU, {r['variant']} (median)",
+                        "value": f"{r['p50_ms']:.3f} ms", "goal": r["goal"], "ok": r["ok"]})  # fmt: skip
     for r in pick(section="cuda", batch=1, input="host_preprocessed"):
         row = {"row": f"CUDA batch 1, {r['variant']} (median, H2D + D2H incl.)", "value": f"{r['p50_ms']:.3f} ms"}
         if "ok" in r:
@@ -261,6 +269,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="knife checkpoint (else a random-init model)")
     ap.add_argument("--input-size", type=int, default=None, help="network input side (default: checkpoint's or 128)")
+    ap.add_argument("--lcn-sigma", type=float, default=None, help="override the preprocessing's lcn_sigma_px")
+    ap.add_argument("--blur-sigma", type=float, default=None, help="override the preprocessing's blur_sigma_px")
     ap.add_argument("--device", default="auto", help="auto: CPU rows always, CUDA rows when a GPU is present")
     ap.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch and OpenCV CPU thread counts")
     ap.add_argument("--cpu-variants", choices=["all", "default"], default="all")
@@ -280,6 +290,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
 
     dev = resolve_device(args.device)
     model, pre, ranges, source = _model_and_params(args)
+    for field, value in (("lcn_sigma_px", args.lcn_sigma), ("blur_sigma_px", args.blur_sigma)):
+        if value is not None:
+            pre = dataclasses.replace(pre, **{field: value})
+    pre.validate()
     frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     load0 = os.getloadavg()
     t0 = time.perf_counter()

@@ -12,6 +12,7 @@ from ._elastica import *  # noqa: F403
 from ._labels import *  # noqa: F403
 from ._model import *  # noqa: F403
 from ._preprocess import *  # noqa: F403
+from ._preprocess_device import *  # noqa: F403
 from ._runtime import *  # noqa: F403
 from ._sim import *  # noqa: F403
 from ._simgen import *  # noqa: F403

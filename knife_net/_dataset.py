@@ -38,7 +38,7 @@ from torch.utils.data import Dataset
 from cfw_learn import Config, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 from ._model import LABEL_KEYS, LabelScaler
-from ._preprocess import IMAGENET_MEAN, IMAGENET_STD, PreprocessParams, preprocess_image, preprocess_uint8
+from ._preprocess import PreprocessParams, preprocess_image, preprocess_uint8
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,6 @@ __all__ = [
     "camera_meta",
     "dataset_hash",
     "load_dataset",
-    "normalize_uint8",
     "read_meta",
     "validate_meta",
 ]
@@ -710,10 +709,3 @@ class KnifeDataset(Dataset):
             for f in tqdm(futs, desc="load images", disable=not progress, leave=False):
                 f.result()
         return out
-
-
-def normalize_uint8(x: torch.Tensor) -> torch.Tensor:
-    """uint8 ``(B, S, S, 3)`` → ImageNet-normalized float32 ``(B, 3, S, S)`` (channels_last strides), on x's device."""
-    mean = torch.as_tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
-    std = torch.as_tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
-    return (x.permute(0, 3, 1, 2).float() * np.float32(1.0 / 255.0) - mean) / std

@@ -4,7 +4,9 @@
 
 - preprocessing is :func:`knife_net.preprocess_image` with the checkpoint's :class:`PreprocessParams`
   (the one implementation shared with training), run with OpenCV at one thread and written straight into a
-  reusable host buffer;
+  reusable host buffer; on CUDA by default the frames cross to the GPU as they are and
+  :class:`knife_net.DevicePreprocess` (OpenCV's arithmetic in torch, checked against it) runs the same
+  preprocessing inside the CUDA graph (``device_preprocess``);
 - the model runs in eval mode under ``torch.inference_mode`` with channels-last activations and
   BatchNorm folded into the preceding convolution (``fuse_bn``);
 - on CUDA the host buffer is pinned, the input is copied into a static device tensor and the forward pass
@@ -43,6 +45,7 @@ from cfw_learn import Device, atomic_write_bytes, resolve_device
 
 from ._model import LABEL_KEYS, LabelScaler, load_checkpoint
 from ._preprocess import PreprocessParams, preprocess_image
+from ._preprocess_device import DevicePreprocess
 
 __all__ = ["KnifeEstimate", "KnifeEstimator", "fold_batchnorm", "load_torchscript_meta"]
 
@@ -113,8 +116,23 @@ class _Denormalized(nn.Module):
 
 class _GraphEntry(NamedTuple):
     graph: torch.cuda.CUDAGraph | None  # None: this batch size runs eagerly (capture failed)
-    x: torch.Tensor  # static input, (b, 3, S, S) float32 NCHW on the device
+    x: torch.Tensor  # static input on the device: (b, 3, S, S) float32 NCHW, or (b, H, W, 3) uint8 frames
     y: torch.Tensor  # static output, (b, 3) float32 on the device
+
+
+def _graph_name(key: tuple[int, ...]) -> str:
+    return f"batch size {key[0]}" + (f" of {key[1]}×{key[2]} frames" if len(key) == 3 else "")
+
+
+def _chunks(batch: Any, n_max: int, by_shape: bool = False) -> list[tuple[int, int]]:
+    """``[i0, i1)`` ranges of at most ``n_max`` items; with ``by_shape`` also cut where the image shape changes."""
+    out, i0 = [], 0
+    for i in range(1, len(batch) + 1):
+        cut = i == len(batch) or i - i0 == n_max or (by_shape and batch[i].shape != batch[i0].shape)
+        if cut:
+            out.append((i0, i))
+            i0 = i
+    return out
 
 
 class KnifeEstimator:
@@ -139,6 +157,9 @@ class KnifeEstimator:
         fuse_bn: fold BatchNorm into the preceding convolution.
         jit: trace and freeze the CPU model with TorchScript (``None``: on for torch on the CPU, off for CUDA).
         backend: ``"auto"`` (OpenCV DNN on the CPU, torch on CUDA), ``"opencv"`` (CPU only, fp32) or ``"torch"``.
+        device_preprocess: preprocess frames with :class:`~knife_net.DevicePreprocess` on the model's device
+            (torch backend; ``None``: on for CUDA, off on the CPU, where OpenCV is faster). On CUDA the uint8
+            frame is copied to the GPU and preprocessing + network run as one CUDA graph per (batch, frame size).
     """
 
     def __init__(
@@ -156,6 +177,7 @@ class KnifeEstimator:
         fuse_bn: bool = True,
         jit: bool | None = None,
         backend: str = "auto",
+        device_preprocess: bool | None = None,
         meta: dict[str, Any] | None = None,
     ) -> None:
         if not isinstance(preprocess, PreprocessParams):
@@ -185,6 +207,12 @@ class KnifeEstimator:
                 if bad:
                     raise ValueError(f"backend='opencv' with {why}: use backend='torch'")
         self.backend = backend
+        if device_preprocess is None:
+            device_preprocess = self.device.is_cuda and backend == "torch"
+        if device_preprocess and backend != "torch":
+            raise ValueError(f"device_preprocess=True needs backend='torch', got backend={backend!r}")
+        self.device_preprocess = bool(device_preprocess)
+        self._device_pre: dict[tuple[int, int], DevicePreprocess] = {}
         self.preprocess = preprocess
         scaler = LabelScaler(label_ranges)  # validates: ValueError naming a bad range
         self.label_ranges = scaler.to_dict()
@@ -214,10 +242,8 @@ class KnifeEstimator:
         elif (not self.device.is_cuda) if jit is None else bool(jit):
             self._fn = _freeze(core, torch.zeros((1, *self.input_shape), device=self.device.torch))
 
-        self._host = self._host_out = torch.empty(0)  # staging buffers (pinned on CUDA), grown on demand
-        self._host_np = self._host.numpy()
-        self._reserve(1)
-        self._graphs: dict[int, _GraphEntry] = {}
+        self._staging: dict[tuple[Any, ...], torch.Tensor] = {}  # host buffers (pinned on CUDA), grown on demand
+        self._graphs: dict[tuple[int, ...], _GraphEntry] = {}  # (b,) or (b, H, W) → graph
         self._pool = None
 
     # ------------------------------------------------------------------ construction
@@ -293,14 +319,22 @@ class KnifeEstimator:
         """
         batch, single = _as_image_batch(images)
         out = np.empty((len(batch), 3), dtype=np.float64)
-        for i0 in range(0, len(batch), self.batch_size_max):
-            chunk = batch[i0 : i0 + self.batch_size_max]
-            b = len(chunk)
-            self._reserve(b)
-            with _opencv_single_thread():
+        for i0, i1 in _chunks(batch, self.batch_size_max, by_shape=self.device_preprocess):
+            chunk, b = batch[i0:i1], i1 - i0
+            if self.device_preprocess:
+                frame = chunk[0].shape[:2]
+                host = self._stage("frames", b, (*frame, 3), torch.uint8)
+                hn = host.numpy()
                 for j, img in enumerate(chunk):
-                    preprocess_image(img, self.preprocess, self._host_np[j])
-            out[i0 : i0 + b] = self._run_host(b)
+                    hn[j] = img
+            else:
+                frame = None
+                host = self._stage("input", b, self.input_shape, torch.float32)
+                hn = host.numpy()
+                with _opencv_single_thread():
+                    for j, img in enumerate(chunk):
+                        preprocess_image(img, self.preprocess, hn[j])
+            out[i0:i1] = self._run_host(host, frame)
         return out[0] if single else out
 
     def estimate(self, image: np.ndarray) -> KnifeEstimate:
@@ -319,11 +353,10 @@ class KnifeEstimator:
         xb = x[None] if single else x
         self._check_input_shape(tuple(xb.shape))
         out = np.empty((len(xb), 3), dtype=np.float64)
-        for i0 in range(0, len(xb), self.batch_size_max):
-            b = min(self.batch_size_max, len(xb) - i0)
-            self._reserve(b)
-            self._host_np[:b] = xb[i0 : i0 + b]
-            out[i0 : i0 + b] = self._run_host(b)
+        for i0, i1 in _chunks(xb, self.batch_size_max):
+            host = self._stage("input", i1 - i0, self.input_shape, torch.float32)
+            host.numpy()[:] = xb[i0:i1]
+            out[i0:i1] = self._run_host(host, None)
         return out[0] if single else out
 
     def predict_tensor(self, x: torch.Tensor) -> torch.Tensor:
@@ -343,7 +376,7 @@ class KnifeEstimator:
             return torch.from_numpy(self._cv_forward(x.contiguous().numpy()))
         with torch.inference_mode():
             if self.cuda_graph:
-                entry = self._graph(len(x))
+                entry = self._graph(len(x), None)
                 if entry.graph is not None:
                     entry.x.copy_(x)
                     entry.graph.replay()
@@ -354,51 +387,69 @@ class KnifeEstimator:
         if len(shape) != 4 or shape[1:] != self.input_shape or shape[0] < 1:
             raise ValueError(f"x: expected shape (B >= 1, {', '.join(map(str, self.input_shape))}), got {shape}")
 
-    def _reserve(self, b: int) -> None:
-        """Make the host staging buffers hold at least ``b`` images (grown ×2, capped at ``batch_size_max``)."""
-        if len(self._host) >= b:
-            return
-        n = min(self.batch_size_max, max(b, 2 * len(self._host)))
-        pin = self.device.is_cuda
-        self._host = torch.empty((n, *self.input_shape), dtype=torch.float32, pin_memory=pin)
-        self._host_np = self._host.numpy()
-        self._host_out = torch.empty((n, 3), dtype=torch.float32, pin_memory=pin)
+    def _stage(self, kind: str, b: int, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        """The first ``b`` rows of a reusable host buffer ``(n, *shape)``, pinned on CUDA, grown ×2 up to the cap."""
+        key = (kind, *shape)
+        buf = self._staging.get(key)
+        if buf is None or len(buf) < b:
+            n = min(self.batch_size_max, max(b, 2 * (0 if buf is None else len(buf))))
+            buf = torch.empty((n, *shape), dtype=dtype, pin_memory=self.device.is_cuda)
+            self._staging[key] = buf
+        return buf[:b]
 
-    def _run_host(self, b: int) -> np.ndarray:
-        """Run the first ``b`` rows of the host buffer; returns float64 ``(b, 3)``."""
+    def _forward(self, x: torch.Tensor, frame: tuple[int, int] | None) -> torch.Tensor:
+        """The network on a device batch: preprocessed float32, or uint8 frames of size ``frame`` (preprocessed)."""
+        if frame is not None:
+            pre = self._device_pre.get(frame)
+            if pre is None:
+                pre = self._device_pre[frame] = DevicePreprocess(self.preprocess, *frame).to(self.device.torch)
+            x = pre(x)
+        return self._fn(x)
+
+    def _run_host(self, host: torch.Tensor, frame: tuple[int, int] | None) -> np.ndarray:
+        """Run a staged host batch (see :meth:`_forward`); returns float64 ``(b, 3)``."""
+        b = len(host)
         if self._cvnet is not None:
-            return self._cv_forward(self._host_np[:b]).astype(np.float64)
+            return self._cv_forward(host.numpy()).astype(np.float64)
         with torch.inference_mode():
             if not self.device.is_cuda:
-                return self._fn(self._host[:b]).double().numpy()
-            entry = self._graph(b) if self.cuda_graph else None
+                return self._forward(host, frame).double().numpy()
+            entry = self._graph(b, frame) if self.cuda_graph else None
             if entry is not None and entry.graph is not None:
-                entry.x.copy_(self._host[:b], non_blocking=True)
+                entry.x.copy_(host, non_blocking=True)
                 entry.graph.replay()
                 y = entry.y
             else:  # eager: no graphs, or capture failed for this batch size
-                y = self._fn(self._host[:b].to(self.device.torch, non_blocking=True))
-            self._host_out[:b].copy_(y, non_blocking=True)
+                y = self._forward(host.to(self.device.torch, non_blocking=True), frame)
+            out = self._stage("output", b, (3,), torch.float32)
+            out.copy_(y, non_blocking=True)
             torch.cuda.current_stream(self.device.torch).synchronize()
-            return self._host_out[:b].numpy().astype(np.float64)
+            return out.numpy().astype(np.float64)
 
     def _cv_forward(self, x: np.ndarray) -> np.ndarray:
         """OpenCV DNN forward of a float32 ``(b, 3, S, S)`` array → float32 ``(b, 3)`` mm/deg."""
         self._cvnet.setInput(x)
         return self._cvnet.forward().reshape(len(x), 3)
 
-    def _graph(self, b: int) -> _GraphEntry:
-        """The CUDA graph of batch size ``b`` (warm-up and capture on first use; eager entry if capture fails)."""
-        entry = self._graphs.get(b)
+    def _graph(self, b: int, frame: tuple[int, int] | None) -> _GraphEntry:
+        """The CUDA graph of ``b`` frames of size ``frame`` (``None``: of preprocessed input).
+
+        Warm-up and capture on first use; an eager entry if capture fails.
+        """
+        key = (b,) if frame is None else (b, *frame)
+        entry = self._graphs.get(key)
         if entry is not None:
             return entry
         dev = self.device.torch
-        x = torch.zeros((b, *self.input_shape), dtype=torch.float32, device=dev)
+        if frame is None:
+            x = torch.zeros((b, *self.input_shape), dtype=torch.float32, device=dev)
+        else:
+            x = torch.zeros((b, *frame, 3), dtype=torch.uint8, device=dev)
         side = torch.cuda.Stream(dev)
         side.wait_stream(torch.cuda.current_stream(dev))
         with torch.cuda.stream(side):
             for _ in range(3):  # warm-up: cuDNN algorithm selection, allocator, lazy init — outside the capture
-                y = self._fn(x)
+                y = self._forward(x, frame)
         torch.cuda.current_stream(dev).wait_stream(side)
         torch.cuda.synchronize(dev)
         try:
@@ -406,16 +457,16 @@ class KnifeEstimator:
                 self._pool = torch.cuda.graph_pool_handle()
             graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(graph, pool=self._pool):
-                y = self._fn(x)
+                y = self._forward(x, frame)
             graph.replay()
             torch.cuda.synchronize(dev)
             entry = _GraphEntry(graph, x, y)
-            log.info("KnifeEstimator: captured a CUDA graph for batch size %d", b)
+            log.info("KnifeEstimator: captured a CUDA graph for %s", _graph_name(key))
         except RuntimeError as e:  # capture unsupported (driver, op): run this batch size eagerly
-            log.warning("KnifeEstimator: CUDA graph capture failed for batch size %d (%s); running eagerly", b, e)
+            log.warning("KnifeEstimator: CUDA graph capture failed for %s (%s); running eagerly", _graph_name(key), e)
             torch.cuda.synchronize(dev)
             entry = _GraphEntry(None, x, y)
-        self._graphs[b] = entry
+        self._graphs[key] = entry
         return entry
 
     # ------------------------------------------------------------------ export

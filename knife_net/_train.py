@@ -33,7 +33,7 @@ from torch import nn
 
 from cfw_learn import Config, atomic_write_bytes, atomic_write_json, check, check_positive, resolve_device
 
-from ._dataset import KnifeDataset, dataset_hash, normalize_uint8
+from ._dataset import KnifeDataset, dataset_hash
 from ._model import (
     LABEL_KEYS,
     KnifeNet,
@@ -43,6 +43,7 @@ from ._model import (
     checkpoint_model_config,
     save_checkpoint,
 )
+from ._preprocess_device import normalize_uint8
 
 log = logging.getLogger(__name__)
 

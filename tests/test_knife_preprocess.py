@@ -121,3 +121,89 @@ def test_local_contrast_normalization_divides_out_lighting():
 def test_bad_lcn_named(bad, size):
     with pytest.raises(ValueError, match="lcn_sigma_px"):
         PreprocessParams(input_size=size, lcn_sigma_px=bad).validate()
+
+
+# ---------------------------------------------------------------------- DevicePreprocess (torch) vs OpenCV
+# The reference is the OpenCV path itself (preprocess_image, what training saw). DevicePreprocess reproduces
+# OpenCV's integer and float arithmetic, so wherever OpenCV computes in integers or in a fixed float order
+# (crop, convertScaleAbs, both resize modes, grey conversion, the uint8 Gaussian) the normalized output is equal bit
+# for bit. The local contrast normalization sums a float32 Gaussian window, which OpenCV vectorizes in its own
+# order; rounding its result to 8 bits may then land one level apart on values within float rounding of a .5 tie:
+# at most 1 level, on at most 1e-3 of the values.
+DEVICE_CASES = [
+    # (frame H, W, PreprocessParams kwargs) — resize mode in the comment
+    (480, 640, {"roi": (0.1, 0.0, 0.9, 1.0)}),  # area, 3.75 × 4 (the RealSense frame)
+    (480, 640, {"roi": (0.0, 0.0, 1.0, 1.0), "contrast": 1.3, "brightness": -10.0, "blur_sigma_px": 1.5}),
+    (256, 256, {}),  # area fast path, 2 × 2
+    (384, 512, {"blur_sigma_px": 3.5}),  # area fast path, 3 × 4
+    (333, 517, {"roi": (0.23, 0.11, 0.87, 0.95), "contrast": 0.7, "brightness": 3.3}),  # area, odd sizes
+    (84, 128, {"roi": (0.1, 0.0, 0.9, 1.0)}),  # linear upscaling (the simulator's render)
+    (97, 131, {"contrast": 1.2, "blur_sigma_px": 0.7}),  # linear, odd sizes
+    (200, 100, {"input_size": 64}),  # linear: one side shrinks, one grows
+]
+LCN_CASES = [
+    (480, 640, {"roi": (0.1, 0.0, 0.9, 1.0), "lcn_sigma_px": 8.0, "blur_sigma_px": 3.5}),
+    (84, 128, {"roi": (0.1, 0.0, 0.9, 1.0), "lcn_sigma_px": 3.0, "contrast": 1.3, "brightness": -10.0}),
+]
+
+
+def _frames(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Three frames: uniform noise, a ramp with noise, and flat patches with soft edges (LCN's hard case)."""
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    ramp = np.clip(np.linspace(0, 255, w)[None, :, None] + rng.normal(0, 20, (h, w, 3)), 0, 255)
+    patches = scipy.ndimage.gaussian_filter(rng.uniform(0, 255, (h // 8 + 1, w // 8 + 1, 3)), (1, 1, 0))
+    patches = np.repeat(np.repeat(patches, 8, 0), 8, 1)[:h, :w]
+    return np.stack([noise, ramp.astype(np.uint8), patches.astype(np.uint8)])
+
+
+def _run_device(frames: np.ndarray, p: PreprocessParams, device) -> np.ndarray:
+    import torch
+
+    from knife_net import DevicePreprocess
+
+    m = DevicePreprocess(p, *frames.shape[1:3]).to(device.torch)
+    out = m(torch.from_numpy(frames).to(device.torch))
+    assert out.dtype == torch.float32 and tuple(out.shape) == (len(frames), 3, p.input_size, p.input_size)
+    return out.cpu().numpy()
+
+
+@pytest.mark.parametrize("h, w, kw", DEVICE_CASES)
+def test_device_preprocess_equals_opencv_bit_for_bit(device, h, w, kw):
+    p = PreprocessParams(**kw)
+    frames = _frames(h, w)
+    ref = np.stack([preprocess_image(f, p) for f in frames])
+    np.testing.assert_array_equal(_run_device(frames, p, device), ref, err_msg=f"{h}x{w} {kw}")
+
+
+def _levels(x: np.ndarray) -> np.ndarray:
+    mean = np.array([0.485, 0.456, 0.406])[:, None, None]
+    std = np.array([0.229, 0.224, 0.225])[:, None, None]
+    return np.rint((x * std + mean) * 255.0).astype(np.int64)
+
+
+@pytest.mark.parametrize("h, w, kw", LCN_CASES)
+def test_device_preprocess_lcn_within_one_level(device, h, w, kw):
+    p = PreprocessParams(**kw)
+    frames = _frames(h, w, seed=1)
+    ref = _levels(np.stack([preprocess_image(f, p) for f in frames]))
+    d = np.abs(_levels(_run_device(frames, p, device)) - ref)
+    assert d.max() <= 1, f"{h}x{w} {kw}: {d.max()} levels apart"
+    assert (d > 0).mean() <= 1e-3, f"{h}x{w} {kw}: {(d > 0).mean():.2e} of the values differ"
+
+
+def test_device_preprocess_rejects_bad_frames():
+    import torch
+
+    from knife_net import DevicePreprocess
+
+    m = DevicePreprocess(PreprocessParams(input_size=32), 48, 64)
+    for bad, match in [
+        (torch.zeros((1, 48, 64, 3)), "float32"),
+        (torch.zeros((1, 48, 60, 3), dtype=torch.uint8), r"\(1, 48, 60, 3\)"),
+        (torch.zeros((48, 64, 3), dtype=torch.uint8), r"\(48, 64, 3\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            m(bad)
+    with pytest.raises(ValueError, match="height=0"):
+        DevicePreprocess(PreprocessParams(), 0, 64)

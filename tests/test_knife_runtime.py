@@ -224,13 +224,40 @@ def test_device_matches_cpu(device, model, ckpt, images):
     for _ in range(2):  # first call captures, second replays
         np.testing.assert_allclose(_norm(est(images)), _norm(ref), rtol=0, atol=atol, err_msg=f"{device} batch")
         np.testing.assert_allclose(_norm(est(images[1])), _norm(ref[1]), rtol=0, atol=atol, err_msg=f"{device} one")
-    if device.is_cuda:
-        assert set(est._graphs) == {1, len(images)}
+    if device.is_cuda:  # frames go to the GPU as they are: one graph (preprocessing + network) per batch size
+        assert est.device_preprocess
+        assert set(est._graphs) == {(1, *images.shape[1:3]), (len(images), *images.shape[1:3])}
         assert all(e.graph is not None for e in est._graphs.values())
         eager = KnifeEstimator.from_checkpoint(ckpt, device=str(device), cuda_graph=False)
         np.testing.assert_allclose(eager(images), est(images), rtol=0, atol=1e-4, err_msg="graph vs eager")
 
 
+@pytest.mark.parametrize("graph", [True, False])
+def test_device_preprocess_matches_reference(device, model, ckpt, images, graph):
+    """Frames preprocessed by DevicePreprocess on the model's device: the OpenCV-path reference, for an array
+    batch, chunks, a list of frames of two sizes and one frame (PRE's steps are bit-exact there)."""
+    est = KnifeEstimator.from_checkpoint(
+        ckpt, device=str(device), backend="torch", device_preprocess=True, batch_size_max=3, cuda_graph=graph
+    )
+    atol = 2e-3 if device.is_cuda else ATOL
+    small = [im[:90, :130].copy() for im in images[:2]]
+    mixed = [images[0], small[0], small[1], images[1]]
+    ref_mixed = np.concatenate([_reference(model, images[:1]), _reference(model, np.stack(small)),
+                                _reference(model, images[1:2])])  # fmt: skip
+    for _ in range(2):  # on CUDA with graphs: first call captures, second replays
+        np.testing.assert_allclose(_norm(est(images)), _norm(_reference(model, images)), rtol=0, atol=atol)
+        np.testing.assert_allclose(_norm(est(mixed)), _norm(ref_mixed), rtol=0, atol=atol, err_msg="mixed sizes")
+        np.testing.assert_allclose(_norm(est(images[2])), _norm(_reference(model, images[2:3])[0]), rtol=0, atol=atol)
+    if device.is_cuda and graph:
+        assert {(3, 120, 160), (2, 120, 160), (2, 90, 130), (1, 120, 160)} <= set(est._graphs)
+
+
+def test_device_preprocess_options(model):
+    assert not KnifeEstimator(model, PRE, RANGES, device="cpu").device_preprocess  # CPU default: OpenCV
+    with pytest.raises(ValueError, match="device_preprocess=True needs backend='torch'"):
+        KnifeEstimator(model, PRE, RANGES, device="cpu", backend="opencv", device_preprocess=True)
+
+
 def test_exports_listed():
-    for name in ("KnifeEstimator", "KnifeEstimate", "fold_batchnorm", "load_torchscript_meta"):
+    for name in ("KnifeEstimator", "KnifeEstimate", "fold_batchnorm", "load_torchscript_meta", "DevicePreprocess"):
         assert hasattr(knife_net, name)

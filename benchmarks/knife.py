@@ -197,14 +197,11 @@ def bench_sim(args) -> list[dict[str, Any]]:
     parent's unpickling of 220 MB batches from the queues being the bound.
     """
     dev = resolve_device(args.device)
-    # On CUDA the simulator + renderer figure is physics + render + device→host copy; the OpenCV augmentation (a
-    # CPU post-process, threaded and overlapped with the next render there) is the extra run with augment=True.
+    # On CUDA the OpenCV augmentation (a CPU post-process, ~0.3 ms/image, reported in the stages) would cap the
+    # rate at the host; the simulator + renderer figure is physics + render + device→host copy.
     counts = args.sim_workers or ([1] if dev.is_cuda else [os.cpu_count() or 1])
-    runs = [knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda, workers=w)
+    return [knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda, workers=w)
             for w in counts]  # fmt: skip
-    if dev.is_cuda:
-        runs.append(knife_net.sim_throughput(device=args.device, quick=args.quick, augment=True))
-    return runs
 
 
 def _print_row(row: dict[str, Any]) -> None:
@@ -219,9 +216,7 @@ def _print_row(row: dict[str, Any]) -> None:
     print(f"{lab} {val}{ok}", file=sys.stderr, flush=True)  # stdout stays free for `cfw knife bench --json`
 
 
-def summarize(
-    rows: list[dict[str, Any]], sim: dict[str, Any] | None = None, sim_extra: list[dict[str, Any]] = ()
-) -> list[dict[str, Any]]:
+def summarize(rows: list[dict[str, Any]], sim: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """The goal rows as ``{"row", "value", "goal", "ok"}`` (what ``cfw knife report`` tabulates)."""
     out = []
 
@@ -256,9 +251,6 @@ def summarize(
                     "value": f"{sim['images_per_s']:.0f} images/s", "goal": "CPU ≥ 300, GPU ≥ 20 000",
                     "ok": sim["images_per_s"] >= (20_000 if sim["device"].startswith("cuda") else 300)})  # fmt: skip
         out.append({"row": "renderer only (no host copy)", "value": f"{sim['render_only_images_per_s']:.0f} images/s"})
-    for r in sim_extra:
-        out.append({"row": f"simulator + renderer + augmentation ({r['workers']} process(es))",
-                    "value": f"{r['images_per_s']:.0f} images/s"})  # fmt: skip
     return out
 
 
@@ -334,12 +326,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         result["rows"] += bench_cuda(model, pre, ranges, args, frame, dev)
     if args.sim:
         result["sim_runs"] = bench_sim(args)
-        plain = [r for r in result["sim_runs"] if r["augment"] == (not dev.is_cuda)]
-        result["sim"] = max(plain, key=lambda r: r["images_per_s"])
+        result["sim"] = max(result["sim_runs"], key=lambda r: r["images_per_s"])
         for r in result["sim_runs"]:
             print("sim", json.dumps(r), file=sys.stderr)
-    extra = [r for r in result.get("sim_runs", []) if r["augment"] and dev.is_cuda]
-    result["summary"] = summarize(result["rows"], result.get("sim"), extra)
+    result["summary"] = summarize(result["rows"], result.get("sim"))
     result["loadavg_start_end"] = [load0, os.getloadavg()]
     result["wall_s"] = time.perf_counter() - t0
     atomic_write_json(args.out, result)

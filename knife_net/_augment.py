@@ -8,7 +8,6 @@ than training ever sees. Depth images are never augmented (they feed the label p
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import math
 
@@ -71,19 +70,13 @@ def augment_profile(name: str) -> AugmentParams:
 
 
 def augment_images(
-    rgb: np.ndarray, params: AugmentParams, rng: np.random.Generator, threads: int = 1
+    rgb: np.ndarray, params: AugmentParams, rng: np.random.Generator
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Augment a batch ``(B, H, W, 3)`` uint8 RGB; returns the new batch and per-image parameter columns.
-
-    Every random number is drawn first, in one fixed order, so ``threads`` (images processed in parallel, OpenCV
-    and NumPy release the GIL) changes the speed but not the output.
-    """
+    """Augment a batch ``(B, H, W, 3)`` uint8 RGB; returns the new batch and per-image parameter columns."""
     params.validate()
     rgb = np.asarray(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be uint8 (B, H, W, 3), got {rgb.dtype} {rgb.shape}")
-    if not (isinstance(threads, int) and threads >= 1):
-        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     B = rgb.shape[0]
     u = lambda r: rng.uniform(r[0], r[1], B)  # noqa: E731
     gain, offset, gamma = u(params.gain), u(params.offset), u(params.gamma)
@@ -92,17 +85,16 @@ def augment_images(
     out = np.empty_like(rgb)
     levels = np.arange(256, dtype=np.float32) / 255.0
     H, W = rgb.shape[1:3]
-    # One block of sensor noise per call, read at a random offset per noisy image (cheaper than B fresh draws).
+    # One block of sensor noise per call, read at a random offset per image (cheaper than B fresh draws).
     bank = rng.standard_normal(2 * H * W * 3, dtype=np.float32)
-    start = np.array([rng.integers(0, H * W * 3) if noise[i] > 0 else 0 for i in range(B)], dtype=np.int64)
-
-    def one(i: int) -> None:
+    for i in range(B):
         lut = np.power(np.clip(levels * gain[i] + offset[i] / 255.0, 0.0, 1.0), gamma[i]) * 255.0
         img8 = cv2.LUT(rgb[i], np.clip(np.rint(lut), 0, 255).astype(np.uint8))
         if blur[i] > 0.05:
             img8 = cv2.GaussianBlur(img8, (0, 0), float(blur[i]))
         if noise[i] > 0:
-            n = bank[start[i] : start[i] + H * W * 3].reshape(H, W, 3)
+            o = int(rng.integers(0, H * W * 3))
+            n = bank[o : o + H * W * 3].reshape(H, W, 3)
             img8 = np.clip(img8 + noise[i] * n + 0.5, 0, 255).astype(np.uint8)
         if use_jpeg[i]:
             ok, buf = cv2.imencode(".jpg", img8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality[i])])
@@ -110,14 +102,6 @@ def augment_images(
                 raise RuntimeError("cv2.imencode failed")
             img8 = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
         out[i] = img8
-
-    if threads == 1 or B < 2:
-        for i in range(B):
-            one(i)
-    else:
-        with concurrent.futures.ThreadPoolExecutor(min(threads, B), thread_name_prefix="knife-aug") as pool:
-            for _ in pool.map(one, range(B), chunksize=max(1, B // (4 * threads))):
-                pass
     cols = {
         "aug_gain": gain, "aug_offset": offset, "aug_gamma": gamma, "aug_blur_px": blur, "aug_noise": noise,
         "aug_jpeg_quality": np.where(use_jpeg, quality, 100.0),

@@ -76,7 +76,6 @@ def generate(
     augment: bool = True,
     state_offset: int = 0,
     workers: int = 1,
-    augment_threads: int | None = None,
 ) -> Iterator[dict[str, Any]]:
     """Synthetic RGB-D images with labels, one batch (one frame of up to ``batch_worlds`` states) at a time.
 
@@ -105,9 +104,6 @@ def generate(
             ``k mod N``; batches are yielded in chunk order. Use ``workers = cores`` on CPU (Warp runs one CPU
             kernel on one core); on CUDA ``1`` with a large ``batch_worlds``. A script that calls this with
             ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard (``spawn`` re-imports it).
-        augment_threads: threads of the image augmentation per process (``augment_images``; the output does not
-            depend on it). ``None``: ``min(8, cores)`` on CUDA, where the host would otherwise wait on one core;
-            ``1`` on the CPU, where the worker processes already use the cores.
 
     Yields:
         dicts with ``rgb`` uint8 ``(B, H, W, 3)``, ``depth`` uint16 ``(B, H, W)`` mm (clean: no image noise),
@@ -126,15 +122,13 @@ def generate(
         raise ValueError(f"batch_worlds must be an int >= 1, got {batch_worlds!r}")
     if not (isinstance(seed, int) and seed >= 0):
         raise ValueError(f"seed must be an int >= 0, got {seed!r}")
-    if augment_threads is not None and not (isinstance(augment_threads, int) and augment_threads >= 1):
-        raise ValueError(f"augment_threads must be None or an int >= 1, got {augment_threads!r}")
     knife.validate()
     camera.validate()
     randomization_profile(profile)  # fail early on a bad profile name
     job = _Job(
         knife=knife, camera=camera, n_states=n_states, frames_per_state=frames_per_state, profile=profile, seed=seed,
         device=device, nworld=min(batch_worlds, n_states), phi_max_deg=phi_max_deg, moment_frac=moment_frac,
-        augment=augment, state_offset=state_offset, augment_threads=augment_threads,
+        augment=augment, state_offset=state_offset,
     )  # fmt: skip
     n_chunks = -(-n_states // job.nworld)
     workers = min(workers, n_chunks)
@@ -160,7 +154,6 @@ class _Job:
     moment_frac: float
     augment: bool
     state_offset: int
-    augment_threads: int | None = None
 
 
 def _run_chunks(
@@ -169,11 +162,9 @@ def _run_chunks(
     """Simulate the given chunks in this process, one yielded batch per frame (``timer``: stage seconds).
 
     Chunk ``k`` draws loads and appearance from ``default_rng([seed, k])`` and the image augmentation from its own
-    stream ``default_rng([seed, k, 1])``, so the work can overlap without changing the output: the next frame's
-    appearance is drawn in a thread while the current one renders, and, when the augmentation runs on more than
-    one thread (``augment_threads``, by default only on CUDA), a frame is augmented while the next one renders (one
-    augmentation at a time, so ``rng_aug`` is used in frame order). With a ``timer`` the stages run one after the
-    other. An augmentation thread overlapping the render gave no measurable gain on the 2-core CPU.
+    stream ``default_rng([seed, k, 1])`` (so the augmentation could run elsewhere without changing the output; an
+    augmentation thread overlapping the render was tried and gave no measurable gain on the 2-core CPU). The next
+    frame's appearance is drawn in a thread while the current one renders (``rng`` is used in the same order).
     """
     from ._augment import augment_images, augment_profile
 
@@ -181,12 +172,7 @@ def _run_chunks(
     B = job.nworld
     sim = sim or KnifeSim(job.knife, job.camera, nworld=B, device=job.device, seed=job.seed)
     clock = _StageClock(timer, sim.device.is_cuda)
-    aug_threads = job.augment_threads or (min(8, os.cpu_count() or 1) if sim.device.is_cuda else 1)
-    overlap = job.augment and aug_threads > 1 and timer is None
-    with (
-        concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="knife-draw") as pool,
-        concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="knife-augment") as aug_pool,
-    ):
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="knife-draw") as pool:
         for k in chunks:
             rng = np.random.default_rng([job.seed, k])
             rng_aug = np.random.default_rng([job.seed, k, 1])
@@ -198,12 +184,6 @@ def _run_chunks(
                 sim.set_loads(loads["force_n"], loads["moment_nm"])
                 sim.settle()
                 labels = sim.ground_truth()
-            state = {c: loads[c] for c in ("alpha", "beta_deg", "mu")}
-            state["force_n"] = np.hypot(loads["force_n"][:, 0], loads["force_n"][:, 1])
-            state["moment_nm"] = loads["moment_nm"]
-            ids = np.arange(start, start + n, dtype=np.int64) + job.state_offset
-            chunk = (labels[:n], ids, state, sim.last_settle_steps)
-            pending = None  # (augmentation future, depth, cols, frame) of the previous frame
             draw = pool.submit(sim.draw_appearance, rand, rng)
             for frame in range(job.frames_per_state):
                 with clock("randomize"):
@@ -213,49 +193,22 @@ def _run_chunks(
                     draw = pool.submit(sim.draw_appearance, rand, rng)
                 with clock("render"):
                     rgb, depth = sim.render()
-                if overlap:  # wait for the previous frame's augmentation, start this one's, then hand the previous out
-                    done = None if pending is None else _augmented(chunk, pending)
-                    pending = (aug_pool.submit(augment_images, rgb, aug, rng_aug, aug_threads), depth, cols, frame)
-                    if done is not None:
-                        yield done
-                    continue
                 if job.augment:
                     with clock("augment"):
-                        rgb, acols = augment_images(rgb, aug, rng_aug, threads=aug_threads)
+                        rgb, acols = augment_images(rgb, aug, rng_aug)
                     cols.update(acols)
-                yield _frame_batch(chunk, rgb, depth, cols, frame)
-            if pending is not None:
-                yield _augmented(chunk, pending)
-
-
-def _frame_batch(
-    chunk: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], int],
-    rgb: np.ndarray,
-    depth: np.ndarray,
-    cols: dict[str, Any],
-    frame: int,
-) -> dict[str, Any]:
-    """One yielded batch of ``generate``: one frame's images and columns, for the chunk's first ``len(labels)`` worlds.
-
-    ``chunk`` is ``(labels, state_ids, state columns, settle steps)``.
-    """
-    labels, ids, state, settle_steps = chunk
-    n, B = len(labels), len(rgb)
-    cols = {**cols, **state, "frame": np.full(B, frame), "settle_steps": np.full(B, settle_steps)}
-    return {
-        "rgb": rgb[:n],
-        "depth": depth[:n],
-        "labels": labels.copy(),
-        "state_ids": ids,
-        "params": {c: np.asarray(v)[:n] for c, v in cols.items()},
-    }
-
-
-def _augmented(chunk: tuple[Any, ...], pending: tuple[Any, ...]) -> dict[str, Any]:
-    """The batch of a frame whose augmentation ran in the background: ``pending = (future, depth, cols, frame)``."""
-    fut, depth, cols, frame = pending
-    rgb, acols = fut.result()
-    return _frame_batch(chunk, rgb, depth, {**cols, **acols}, frame)
+                cols.update({c: loads[c] for c in ("alpha", "beta_deg", "mu")})
+                cols["force_n"] = np.hypot(loads["force_n"][:, 0], loads["force_n"][:, 1])
+                cols["moment_nm"] = loads["moment_nm"]
+                cols["frame"] = np.full(B, frame)
+                cols["settle_steps"] = np.full(B, sim.last_settle_steps)
+                yield {
+                    "rgb": rgb[:n],
+                    "depth": depth[:n],
+                    "labels": labels[:n].copy(),
+                    "state_ids": np.arange(start, start + n, dtype=np.int64) + job.state_offset,
+                    "params": {c: np.asarray(v)[:n] for c, v in cols.items()},
+                }
 
 
 class _StageClock:

@@ -164,14 +164,6 @@ def test_augment_identity_and_changes():
     assert out.shape == img.shape and np.all(cols["aug_blur_px"] >= 1.2) and not np.array_equal(out, img)
     with pytest.raises(ValueError, match="uint8"):
         augment_images(img.astype(np.float32), augment_profile("train"), rng)
-    with pytest.raises(ValueError, match="threads"):
-        augment_images(img, augment_profile("train"), rng, threads=0)
-    # the draws come first, so threads change nothing (same images, same columns)
-    many = np.random.default_rng(2).integers(0, 255, (9, 24, 32, 3), dtype=np.uint8)
-    ref, ref_cols = augment_images(many, augment_profile("train"), np.random.default_rng(3))
-    got, got_cols = augment_images(many, augment_profile("train"), np.random.default_rng(3), threads=4)
-    np.testing.assert_array_equal(got, ref)
-    assert all(np.array_equal(got_cols[k], ref_cols[k]) for k in ref_cols)
     with pytest.raises(ValueError, match="profile"):
         augment_profile("bogus")
 
@@ -225,19 +217,15 @@ def test_parallel_workers_give_the_same_batches_and_throughput_runs():
     cam = CameraParams(width=32, height=21)
     one = list(generate(KnifeParams(n_segments=6), cam, workers=1, **kw))
     two = list(generate(KnifeParams(n_segments=6), cam, workers=2, **kw))
-    threaded = list(generate(KnifeParams(n_segments=6), cam, workers=1, augment_threads=3, **kw))
-    assert len(one) == len(two) == len(threaded) == 6
-    for x, y, z in zip(one, two, threaded, strict=True):
-        for key in ("rgb", "depth", "labels", "state_ids"):
-            np.testing.assert_array_equal(x[key], y[key], err_msg=f"{key}: 1 vs 2 worker processes")
-            np.testing.assert_array_equal(x[key], z[key], err_msg=f"{key}: 1 vs 3 augmentation threads")
-        for c in x["params"]:
-            np.testing.assert_array_equal(x["params"][c], z["params"][c], err_msg=c)
+    assert len(one) == len(two) == 6
+    for x, y in zip(one, two, strict=True):
+        np.testing.assert_array_equal(x["rgb"], y["rgb"])
+        np.testing.assert_array_equal(x["depth"], y["depth"])
+        np.testing.assert_array_equal(x["labels"], y["labels"])
+        np.testing.assert_array_equal(x["state_ids"], y["state_ids"])
     assert [b["state_ids"][0] for b in one] == [0, 0, 2, 2, 4, 4]
     with pytest.raises(ValueError, match="workers"):
         next(generate(KNIFE, cam, workers=0))
-    with pytest.raises(ValueError, match="augment_threads"):
-        next(generate(KNIFE, cam, augment_threads=0))
     r = sim_throughput(device="cpu", n_images=8, batch_worlds=2, frames_per_state=2, width=32, height=21)
     assert r["images_per_s"] > 0 and r["render_only_images_per_s"] > 0
     assert set(r["stages_ms_per_image"]) == {"physics", "randomize", "render", "augment"}

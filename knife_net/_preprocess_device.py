@@ -17,7 +17,8 @@ It reproduces OpenCV's own arithmetic rather than the ideal operation, so its ou
   both passes, rounded ``(v + 2^15) >> 16``; on float32 (the LCN window): the same float32 kernel, summed in
   float64 (so no TF32 either) and rounded to float32.
 
-``tests/test_knife_preprocess.py`` checks it against the OpenCV path on random and rendered frames.
+``tests/test_knife_preprocess.py`` checks it against the OpenCV path (noise, ramp and flat-patch frames, eight
+frame-size/parameter cases and two with LCN), so an OpenCV release that changed its arithmetic would fail there.
 """
 
 from __future__ import annotations

@@ -135,6 +135,8 @@ DEVICE_CASES = [
     (480, 640, {"roi": (0.1, 0.0, 0.9, 1.0)}),  # area, 3.75 × 4 (the RealSense frame)
     (480, 640, {"roi": (0.0, 0.0, 1.0, 1.0), "contrast": 1.3, "brightness": -10.0, "blur_sigma_px": 1.5}),
     (256, 256, {}),  # area fast path, 2 × 2
+    (256, 128, {}),  # area fast path, 2 × 1 (OpenCV's generic integer path, not its 2 × 2 kernel)
+    (1024, 768, {}),  # area fast path, 8 × 6
     (384, 512, {"blur_sigma_px": 3.5}),  # area fast path, 3 × 4
     (333, 517, {"roi": (0.23, 0.11, 0.87, 0.95), "contrast": 0.7, "brightness": 3.3}),  # area, odd sizes
     (84, 128, {"roi": (0.1, 0.0, 0.9, 1.0)}),  # linear upscaling (the simulator's render)

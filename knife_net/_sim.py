@@ -32,6 +32,7 @@ what the network sees (2.6 ms/image on one CPU core vs 3.8 ms for the full frame
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import logging
@@ -405,6 +406,7 @@ class KnifeSim:
     """
 
     _BATCHED = ("geom_rgba", "geom_size", "light_pos", "light_dir", "light_diffuse", "light_ambient")
+    COPY_THREADS = 4  # CUDA: threads of render's host copy into the fresh arrays (their page faults run in parallel)
     _BATCHED_CAM = ("cam_pos", "cam_quat")
 
     def __init__(
@@ -459,6 +461,7 @@ class KnifeSim:
         self._rgb8: Any = None
         self._depth16: Any = None
         self._pinned: Any = None
+        self._copy_pool: Any = None
         self._graphs: dict[int, Any] = {}  # CUDA: steps per replay → Warp graph (None: capture failed, eager)
         self.last_settle_steps = 0
 
@@ -662,8 +665,21 @@ class KnifeSim:
                 wp.synchronize_device(self.device.warp)
                 src = self._pinned
             # .numpy() of a CPU array is a view of the buffer that the next render overwrites: hand out copies
-            rgb = src[0].numpy().reshape(B, H, W, 3).copy()
-            depth = src[1].numpy().reshape(B, H, W).copy()
+            rgb_src, depth_src = src[0].numpy().reshape(B, H, W, 3), src[1].numpy().reshape(B, H, W)
+            n = self.COPY_THREADS if self.device.is_cuda else 1
+            if n <= 1 or B < 2 * n:
+                return rgb_src.copy(), depth_src.copy()
+            rgb, depth = np.empty_like(rgb_src), np.empty_like(depth_src)
+            if self._copy_pool is None:
+                self._copy_pool = concurrent.futures.ThreadPoolExecutor(n, thread_name_prefix="knife-copy")
+            edges = np.linspace(0, B, n + 1).astype(int)
+
+            def part(k: int) -> None:
+                w = slice(edges[k], edges[k + 1])
+                np.copyto(rgb[w], rgb_src[w])
+                np.copyto(depth[w], depth_src[w])
+
+            list(self._copy_pool.map(part, range(n)))
         return rgb, depth
 
     def render_device(self) -> None:

@@ -403,10 +403,12 @@ class KnifeSim:
         nworld: number of parallel worlds ``B``.
         device: ``"cpu"``, ``"cuda"``, ``"auto"`` or ``None`` (see ``cfw_learn.resolve_device``).
         seed: seed of the appearance randomization stream.
+        copy_threads: threads of :meth:`render`'s host copy into the returned arrays, whose page faults then run in
+            parallel (``None``: 4 on CUDA, where it made one 4 096-world render 2.4× faster on an H100 host; 1 on
+            the CPU, where the ray cast dominates).
     """
 
     _BATCHED = ("geom_rgba", "geom_size", "light_pos", "light_dir", "light_diffuse", "light_ambient")
-    COPY_THREADS = 4  # CUDA: threads of render's host copy into the fresh arrays (their page faults run in parallel)
     _BATCHED_CAM = ("cam_pos", "cam_quat")
 
     def __init__(
@@ -416,6 +418,7 @@ class KnifeSim:
         nworld: int = 16,
         device: str | None = None,
         seed: int = 0,
+        copy_threads: int | None = None,
     ) -> None:
         self._wp = warp_module()  # quiet init first: importing mujoco_warp would init Warp with its stdout banner
         import mujoco_warp as mjw
@@ -426,6 +429,9 @@ class KnifeSim:
             raise ValueError(f"nworld must be a positive int, got {nworld!r}")
         self.nworld = nworld
         self.device = resolve_device(device)
+        if copy_threads is not None and not (isinstance(copy_threads, int) and copy_threads >= 1):
+            raise ValueError(f"copy_threads must be None or an int >= 1, got {copy_threads!r}")
+        self.copy_threads = copy_threads or (4 if self.device.is_cuda else 1)
         self.rng = np.random.default_rng(seed)
         self._mjw = mjw
         self.mjm = mujoco.MjModel.from_xml_string(build_mjcf(self.knife, self.camera))
@@ -666,7 +672,7 @@ class KnifeSim:
                 src = self._pinned
             # .numpy() of a CPU array is a view of the buffer that the next render overwrites: hand out copies
             rgb_src, depth_src = src[0].numpy().reshape(B, H, W, 3), src[1].numpy().reshape(B, H, W)
-            n = self.COPY_THREADS if self.device.is_cuda else 1
+            n = self.copy_threads
             if n <= 1 or B < 2 * n:
                 return rgb_src.copy(), depth_src.copy()
             rgb, depth = np.empty_like(rgb_src), np.empty_like(depth_src)

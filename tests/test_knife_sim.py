@@ -130,6 +130,22 @@ def test_render_sanity_flat_blade_depth(sim6):
     assert blade.std() > 10 and (blade < np.percentile(blade, 50) - 30).mean() > 0.03
 
 
+def test_threaded_host_copy_gives_the_same_frames():
+    """render's host copy split over threads (the CUDA default) hands out the same arrays as one copy."""
+    cam = CameraParams(width=32, height=21)
+    sims = [KnifeSim(KnifeParams(n_segments=6), cam, nworld=16, device="cpu", copy_threads=n) for n in (1, 4)]
+    for sim in sims:
+        sim.set_loads(np.tile([[0.0, 15.0]], (16, 1)))
+        sim.settle()
+        sim.randomize(randomization_profile("train"))
+    (rgb1, d1), (rgb4, d4) = (sim.render() for sim in sims)
+    np.testing.assert_array_equal(rgb4, rgb1)
+    np.testing.assert_array_equal(d4, d1)
+    assert rgb1.std() > 0 and d1.max() > 0, "non-trivial frames"
+    with pytest.raises(ValueError, match="copy_threads"):
+        KnifeSim(nworld=2, device="cpu", copy_threads=0)
+
+
 def test_randomization_changes_images_not_labels_and_is_seeded():
     def run(seed):
         out = list(

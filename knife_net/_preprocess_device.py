@@ -200,8 +200,8 @@ class DevicePreprocess(nn.Module):
         if self.fast is not None:
             return self._resize_area_fast(x)
         xf = x.float()
-        h = torch.zeros((*x.shape[:2], self.idx_x.shape[0], 3), dtype=torch.float32, device=x.device)
-        for j in range(self.idx_x.shape[1]):  # horizontal: buf += S[si] * alpha, in table order
+        h = xf[:, :, self.idx_x[:, 0]] * self.w_x[:, 0, None]  # horizontal: buf = 0 + S[si] alpha, buf += ... in order
+        for j in range(1, self.idx_x.shape[1]):
             h = h + xf[:, :, self.idx_x[:, j]] * self.w_x[:, j, None]
         out = h[:, self.idx_y[:, 0]] * self.w_y[:, 0, None, None]  # vertical: sum = beta0 buf0; sum += ...
         for j in range(1, self.idx_y.shape[1]):

@@ -71,7 +71,7 @@ class Command:
 
     name: str
     help: str
-    config: type[Config]
+    config: type[Config] | Callable[[], type[Config]]
     run: Callable[[Config, RunContext], dict[str, Any]]
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None
     default_rerun: str | None = None
@@ -83,11 +83,14 @@ REGISTRY: dict[str, Command] = {}
 def command(
     name: str,
     help: str,  # noqa: A002 - argparse vocabulary
-    config: type[Config],
+    config: type[Config] | Callable[[], type[Config]],
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     default_rerun: str | None = None,
 ):
-    """Register ``run(cfg, ctx) -> metrics`` as ``cfw <name>`` (``name`` is ``"cmd"`` or ``"group cmd"``)."""
+    """Register ``run(cfg, ctx) -> metrics`` as ``cfw <name>`` (``name`` is ``"cmd"`` or ``"group cmd"``).
+
+    ``config`` is the config class, or a function returning it (imported only when the command runs).
+    """
     parts = name.split()
     if len(parts) not in (1, 2) or (len(parts) == 2 and parts[0] not in GROUPS):
         raise ValueError(f"command name {name!r} must be 'cmd' or '<group> cmd' with a group in {sorted(GROUPS)}")
@@ -132,7 +135,8 @@ def default_out(name: str, root: Path = Path("runs")) -> Path:
 
 def execute(cmd: Command, args: argparse.Namespace) -> int:
     """Resolve config and device, run the command, save config + metrics, report."""
-    cfg = cmd.config.load(args.config) if args.config else cmd.config()
+    cls = cmd.config if isinstance(cmd.config, type) else cmd.config()
+    cfg = cls.load(args.config) if args.config else cls()
     cfg = cfg.override(args.overrides)
     # Command-specific flags with dest "cfg_<key>" (nested: "cfg_<a>__<b>") override config keys.
     extra = [

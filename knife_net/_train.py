@@ -102,6 +102,8 @@ class TrainConfig(Config):
         recalibrate_bn: before each evaluation, re-estimate the running statistics of the *trainable* BatchNorm
             layers as the exact average over this many training batches (0 = off; frozen BatchNorm is never
             touched). Helps short runs, where momentum-averaged statistics lag the weights.
+        steps_per_epoch: optimizer steps per epoch (0 = one pass over the training set; with a streamed source,
+            which never repeats, the epoch length must be given).
         cache_frozen_gb: with a frozen prefix (``model.trainable`` other than ``all``) and no on-device
             augmentation, run the frozen blocks once over the training and validation images and train on their
             output, if it fits in this many GB (0 = never). Same result as running them every step — frozen
@@ -134,6 +136,7 @@ class TrainConfig(Config):
     grad_clip: float = 0.0
     eval_batch_size: int = 0
     recalibrate_bn: int = 0
+    steps_per_epoch: int = 0
     cache_frozen_gb: float = 4.0
 
     @property
@@ -155,6 +158,12 @@ class TrainConfig(Config):
             "aug_blobs",
             self.aug_blobs,
             "an int in [0, 256] (blobs per image; 0 = off)",
+        )
+        check(
+            isinstance(self.steps_per_epoch, int) and self.steps_per_epoch >= 0,
+            "steps_per_epoch",
+            self.steps_per_epoch,
+            "an int >= 0 (0 = one pass over the training set)",
         )
         for name in ("epochs", "batch_size", "eval_every", "num_workers"):
             v = getattr(self, name)
@@ -533,21 +542,65 @@ def _subsample(ds: KnifeDataset, n: int, seed: int) -> KnifeDataset:
     return ds.subset(idx)
 
 
+class _StreamBatches:
+    """Minibatches ``(x, y)`` of a :class:`knife_net.KnifeStream`.
+
+    Each block of ``B · frames`` fresh frames is shuffled on the device and cut into ``batch_size`` pieces (the
+    remainder is dropped).
+    """
+
+    def __init__(self, stream: Any, scaler: LabelScaler, batch_size: int, gen: torch.Generator) -> None:
+        if stream.preprocess is None:
+            raise ValueError("the training stream must preprocess its frames (KnifeStream(preprocess=...))")
+        self.stream, self.scaler, self.bs, self.gen = stream, scaler, batch_size, gen
+        self.images = 0
+        self.block_s = 0.0
+
+    def __iter__(self):
+        while True:
+            t0 = time.perf_counter()
+            blk = self.stream.next()
+            x, y = blk["x"], self.scaler.normalize(blk["labels"])
+            n = len(x)
+            if n < self.bs:
+                raise ValueError(f"stream block of {n} frames < batch_size {self.bs}: raise the stream's batch")
+            perm = torch.randperm(n, device=x.device, generator=self.gen)
+            self.block_s += time.perf_counter() - t0
+            for i in range(n // self.bs):
+                idx = perm[i * self.bs : (i + 1) * self.bs]
+                self.images += self.bs
+                yield x[idx], y[idx]
+
+
+def _stream_hash(stream: Any) -> str:
+    import hashlib
+    import json
+
+    d = {"profile": stream.profile.to_dict(), "camera": stream.camera.to_dict(), "seed": stream.seed,
+         "batch": stream.B, "frames_per_state": stream.F, "settle_steps": stream.settle_steps}  # fmt: skip
+    return "stream:" + hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def train(
     cfg: TrainConfig,
-    train_ds: KnifeDataset,
+    train_ds: KnifeDataset | None,
     val_ds: KnifeDataset | None,
     out_dir: str | os.PathLike,
     progress: bool = True,
+    stream: Any = None,
 ) -> dict[str, Any]:
     """Train a :class:`KnifeNet`; write ``config.yaml``, ``metrics.json``, ``best.pt``, ``last.pt``, ``loss.png``.
 
     Args:
         cfg: the run's config (validated here).
-        train_ds: training frames (its ``preprocess`` and ``label_ranges`` go into the checkpoint).
-        val_ds: validation frames (re-preprocessed like ``train_ds`` if they differ), or None (best = last).
+        train_ds: training frames (its ``preprocess`` and ``label_ranges`` go into the checkpoint); ``None`` with a
+            ``stream``.
+        val_ds: validation frames (re-preprocessed like the training input if they differ), or None (best = last).
         out_dir: output folder (created).
         progress: tqdm bars.
+        stream: a :class:`knife_net.KnifeStream` with ``preprocess`` to train on instead of ``train_ds``: every step
+            sees fresh frames rendered, randomized and preprocessed on the device (no PNG, no host copy);
+            ``cfg.steps_per_epoch`` sets the epoch length.
 
     Returns:
         ``{"best_epoch", "val" (best metrics), "last_val", "history", "best_checkpoint", "last_checkpoint",
@@ -556,6 +609,10 @@ def train(
     from tqdm.auto import tqdm
 
     cfg.validate()
+    if (stream is None) == (train_ds is None):
+        raise ValueError("train: give exactly one of train_ds and stream")
+    if stream is not None and cfg.steps_per_epoch < 1:
+        raise ValueError(f"steps_per_epoch = {cfg.steps_per_epoch}: a streamed run needs an epoch length >= 1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "config.yaml")
@@ -564,29 +621,31 @@ def train(
     cuda = dev.type == "cuda"
     amp, cl = cfg.amp and cuda, cfg.channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
-
-    train_ds = _subsample(train_ds, cfg.max_train_samples, cfg.seed)
-    if len(train_ds) < 2:
-        raise ValueError(f"train_ds has {len(train_ds)} frame(s); training needs at least 2")
-    pp = train_ds.preprocess
-    scaler = LabelScaler(train_ds.label_ranges)
-    t_load = time.perf_counter()
-    x_tr = torch.from_numpy(train_ds.load_uint8(cfg.num_workers, progress)).to(dev)
-    y_tr = torch.from_numpy(scaler.normalize(train_ds.labels).astype(np.float32)).to(dev)
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
+    x_tr = y_tr = None
+    if stream is None:
+        train_ds = _subsample(train_ds, cfg.max_train_samples, cfg.seed)
+        if len(train_ds) < 2:
+            raise ValueError(f"train_ds has {len(train_ds)} frame(s); training needs at least 2")
+        pp = train_ds.preprocess
+        scaler = LabelScaler(train_ds.label_ranges)
+        x_tr = torch.from_numpy(train_ds.load_uint8(cfg.num_workers, progress)).to(dev)
+        y_tr = torch.from_numpy(scaler.normalize(train_ds.labels).astype(np.float32)).to(dev)
+        source_meta = {"dataset_hash": dataset_hash(train_ds.root), "knife": train_ds.meta.get("knife"),
+                       "camera": train_ds.meta.get("camera")}  # fmt: skip
+    else:
+        if str(stream.device.torch) != str(dev):
+            raise ValueError(f"the stream runs on {stream.device.torch}, training on {dev}: use one device")
+        pp = stream.preprocess
+        scaler = LabelScaler(stream.label_ranges())
+        source_meta = {"dataset_hash": _stream_hash(stream), "knife": stream.profile.family.to_dict(),
+                       "camera": stream.camera.to_dict()}  # fmt: skip
     x_va = y_va = None
     if val_ds is not None and len(val_ds) > 0:
         if val_ds.preprocess != pp:
             val_ds = val_ds.with_preprocess(pp)
         x_va = torch.from_numpy(val_ds.load_uint8(cfg.num_workers, progress)).to(dev)
         y_va = torch.from_numpy(scaler.normalize(val_ds.labels).astype(np.float32)).to(dev)
-    log.info(
-        "loaded %d train / %d val images (%.2f GB uint8 on %s) in %.1f s",
-        len(x_tr),
-        0 if x_va is None else len(x_va),
-        (x_tr.numel() + (0 if x_va is None else x_va.numel())) / 1e9,
-        dev,
-        time.perf_counter() - t_load,
-    )
 
     model = build_model(cfg.model, cfg.weights, include_head=cfg.transfer_head).to(dev)
     if str(cfg.weights) == "none" and cfg.model.trainable != "all":
@@ -601,7 +660,7 @@ def train(
     log.info(
         "model: %d parameters, %d trainable (trainable=%r)", counts["total"], counts["trainable"], cfg.model.trainable
     )
-    start = _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt)
+    start = 0 if stream is not None else _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt)
     cache_s = 0.0
     if start:
         tc = time.perf_counter()
@@ -612,22 +671,32 @@ def train(
         cache_s = time.perf_counter() - tc
         log.info("cached the output of the %d frozen blocks %s in %.1f s", start, tuple(x_tr.shape[1:]), cache_s)
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, fused=cuda or None)
-    n = len(x_tr)
-    bs = min(cfg.batch_size, n)
-    steps_per_epoch = n // bs  # drop the last partial batch (BatchNorm dislikes tiny batches)
+    if stream is None:
+        n = len(x_tr)
+        bs = min(cfg.batch_size, n)
+        steps_per_epoch = cfg.steps_per_epoch or n // bs  # drop the last partial batch (BatchNorm dislikes tiny ones)
+        source = None
+    else:
+        bs = cfg.batch_size
+        steps_per_epoch = cfg.steps_per_epoch
+        source = _StreamBatches(stream, scaler, bs, gen)
+        stream_it = iter(source)
+        n = steps_per_epoch * bs * cfg.epochs
     total = steps_per_epoch * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, _lr_lambda(total, round(cfg.warmup_epochs * steps_per_epoch), cfg.min_lr_ratio)
     )
-    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
-    ckpt_meta = {
-        "preprocess": pp,
-        "label_ranges": scaler.to_dict(),
-        "train_config": cfg,
-        "dataset_hash": dataset_hash(train_ds.root),
-        "knife": train_ds.meta.get("knife"),
-        "camera": train_ds.meta.get("camera"),
-    }
+
+    def file_batches():
+        while True:
+            perm = torch.randperm(len(x_tr), device=dev, generator=gen)
+            for s in range(len(x_tr) // bs):
+                idx = perm[s * bs : (s + 1) * bs]
+                xb = x_tr[idx] if start else normalize_uint8(x_tr[idx])
+                yield xb, y_tr[idx]
+
+    batches = stream_it if source is not None else file_batches()
+    ckpt_meta = {"preprocess": pp, "label_ranges": scaler.to_dict(), "train_config": cfg, **source_meta}
     history: list[dict[str, Any]] = []
     best: dict[str, Any] | None = None
     best_score, best_epoch = math.inf, 0
@@ -640,14 +709,14 @@ def train(
     for epoch in range(1, cfg.epochs + 1):
         model.train()
         te = time.perf_counter()
-        perm = torch.randperm(n, device=dev, generator=gen)
         loss_sum = torch.zeros((), device=dev)
         for s in range(steps_per_epoch):
-            idx = perm[s * bs : (s + 1) * bs]
-            xb = x_tr[idx] if start else _augment(normalize_uint8(x_tr[idx]), cfg, gen)
+            xb, yb = next(batches)
+            if not start:
+                xb = _augment(xb, cfg, gen)
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
                 pred = model(xb.contiguous(memory_format=fmt), start)
-            loss = nn.functional.mse_loss(pred.float(), y_tr[idx])
+            loss = nn.functional.mse_loss(pred.float(), yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -672,7 +741,8 @@ def train(
         t_train += time.perf_counter() - te
         row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "lr": sched.get_last_lr()[0]}
         if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
-            recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
+            if x_tr is not None:
+                recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
             yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl, start)
             row["val_loss"] = float(nn.functional.mse_loss(yp, y_va))
             last_val = metrics_from_predictions(
@@ -692,7 +762,7 @@ def train(
         if epoch < cfg.epochs:  # an interrupted run keeps its latest epoch (the final last.pt follows below)
             save_checkpoint(out / "last.pt", model, epoch=epoch, metrics=last_val or {}, **ckpt_meta)
     bar.close()
-    if x_va is None:
+    if x_va is None and x_tr is not None:
         recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
     save_checkpoint(out / "last.pt", model, epoch=cfg.epochs, metrics=last_val or {}, **ckpt_meta)
     if best is None:  # no validation set: the last epoch is the best
@@ -710,6 +780,7 @@ def train(
         "val_samples": 0 if x_va is None else len(x_va),
         "seconds": seconds,
         "train_images_per_s": steps_per_epoch * bs * cfg.epochs / max(t_train, 1e-9),
+        "stream_generation_s": source.block_s if source is not None else 0.0,
         "cached_frozen_blocks": start,
         "cache_seconds": cache_s,
         "parameters": counts,

@@ -1,0 +1,1063 @@
+"""Streamed synthetic knife data on the device: a family of blades, randomized scenes, a camera model — no host copy.
+
+:class:`KnifeStream` simulates ``B`` worlds of one MuJoCo Warp model whose geometry is set **per world** from a
+:class:`KnifeFamily` (free length, width, thickness, Young's modulus, dot pitch and diameter) through batched model
+fields, so one batch holds many different knives:
+
+* the blade is the hinge chain of :mod:`knife_net._sim` (``N`` links, stiffness ``E I / ℓ`` per hinge, the
+  quasi-static settle with implicit damping), with the links' ``body_pos``, the boxes' ``geom_size``/``geom_pos``,
+  ``jnt_stiffness`` and ``dof_damping`` written per world;
+* the printed dots are *slots*: each link owns ``KX × NY`` dot geoms; a world's dot grid (pitch ``p``, diameter
+  ``d``) is laid out on the undeformed back face, every dot goes to the slot of the link that holds it, and unused
+  slots shrink to nothing inside the blade;
+* the scene: blade/dot/plaster/clamp colours, plaster smudges over a fraction of the dots, a background plane at a
+  random distance, plain or textured (builtin checker / gradient / noise textures with a random tint and scale), up
+  to ``n_clutter`` boxes lying on it, a point light, and the mount camera's pose within its mounting tolerance;
+* loads are dead tip forces whose tip angles spread over ``[0, phi_max]`` (:func:`knife_net.sample_loads`'s law,
+  drawn on the device); the settle runs a fixed number of steps (no host synchronization) and the labels are the
+  simulator's tip pose;
+* each settled state is rendered ``frames_per_state`` times, the scene and camera redrawn per frame; then a sensor
+  model on the device (defocus blur, motion blur, exposure gain/offset/gamma, Gaussian noise, 8-bit
+  quantization), and optionally :class:`knife_net.DevicePreprocess` (the runtime's exact preprocessing) straight
+  into the network input.
+
+Every draw comes from one ``torch.Generator`` on the device, seeded per batch as ``(seed, batch index)``, so a
+stream is reproducible on a device (CPU and CUDA draw different numbers). Ranges are ``(lo, hi)`` uniform draws or
+``(lo, a, b, hi)``: uniform over ``[lo, a] ∪ [b, hi]`` — the shells that out-of-distribution profiles use, so they
+never overlap the training ranges (:func:`stream_profile`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+
+from cfw_learn import Config, check, resolve_device, warp_module
+
+from ._preprocess import PreprocessParams
+from ._preprocess_device import DevicePreprocess
+from ._sim import (
+    _BACKGROUND_Z,
+    _CLAMP_LEN,
+    _CLAMP_TOP,
+    _RELAX,
+    _STEP_DT,
+    PHI_MAX_DEG,
+    CameraParams,
+    KnifeParams,
+    _alpha_max_table,
+    _mj_cam_quat,
+    _pack_kernel,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "KnifeFamily",
+    "KnifeStream",
+    "SceneParams",
+    "SensorParams",
+    "StreamProfile",
+    "STREAM_PROFILES",
+    "OOD_FAMILIES",
+    "stream_profile",
+]
+
+Range = tuple[float, ...]
+
+
+def _check_range(name: str, r: Range, lo_bound: float = -math.inf) -> None:
+    ok = len(r) in (2, 4) and all(isinstance(v, int | float) and math.isfinite(v) for v in r)
+    ok = ok and all(a <= b for a, b in zip(r[:-1], r[1:], strict=False)) and r[0] >= lo_bound
+    check(ok, name, r, f"(lo, hi) or (lo, a, b, hi) ascending, finite, >= {lo_bound}")
+
+
+def _range_hi(r: Range) -> float:
+    return float(r[-1])
+
+
+def _draw(r: Range, shape: tuple[int, ...], gen: torch.Generator, dtype=torch.float64) -> torch.Tensor:
+    """Uniform draws on ``[lo, hi]``, or on ``[lo, a] ∪ [b, hi]`` (by length) for a 4-tuple."""
+    u = torch.rand(shape, generator=gen, device=gen.device, dtype=dtype)
+    if len(r) == 2:
+        return r[0] + (r[1] - r[0]) * u
+    lo, a, b, hi = (float(v) for v in r)
+    w1, w2 = a - lo, hi - b
+    t = u * (w1 + w2)
+    return torch.where(t < w1, lo + t, b + (t - w1))
+
+
+@dataclasses.dataclass
+class KnifeFamily(Config):
+    """Ranges of the blade geometry (mm, GPa); a degenerate range ``(v, v)`` fixes a value.
+
+    The default is the target knife's family: the nominal 100 × 60 × 0.5 mm blade with a 6 mm / 2.5 mm dot grid,
+    ±8 % in length and width, ±20 % in thickness, ±1 mm in pitch.
+    """
+
+    length_mm: Range = (92.0, 108.0)
+    width_mm: Range = (55.0, 65.0)
+    thickness_mm: Range = (0.4, 0.6)
+    youngs_gpa: Range = (190.0, 210.0)
+    dot_pitch_mm: Range = (5.0, 7.0)
+    dot_frac: Range = (0.35, 0.5)  # dot diameter / pitch
+    n_segments: int = 20
+
+    @classmethod
+    def single(cls, knife: KnifeParams) -> KnifeFamily:
+        """The family of exactly one knife."""
+        return cls(
+            length_mm=(knife.length_mm,) * 2,
+            width_mm=(knife.width_mm,) * 2,
+            thickness_mm=(knife.thickness_mm,) * 2,
+            youngs_gpa=(knife.youngs_gpa,) * 2,
+            dot_pitch_mm=(knife.dot_pitch_mm,) * 2,
+            dot_frac=(knife.dot_diameter_mm / knife.dot_pitch_mm,) * 2,
+            n_segments=knife.n_segments,
+        )
+
+    def nominal(self) -> KnifeParams:
+        """The knife at the middle of every range (the template's geometry)."""
+        mid = lambda r: 0.5 * (float(r[0]) + float(r[-1]))  # noqa: E731
+        p = mid(self.dot_pitch_mm)
+        return KnifeParams(
+            length_mm=mid(self.length_mm),
+            width_mm=mid(self.width_mm),
+            thickness_mm=mid(self.thickness_mm),
+            youngs_gpa=mid(self.youngs_gpa),
+            n_segments=self.n_segments,
+            dot_pitch_mm=p,
+            dot_diameter_mm=mid(self.dot_frac) * p,
+        )
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("length_mm", "width_mm", "thickness_mm", "youngs_gpa", "dot_pitch_mm"):
+            _check_range(f"KnifeFamily.{name}", getattr(self, name), 1e-6)
+        _check_range("KnifeFamily.dot_frac", self.dot_frac, 0.05)
+        check(_range_hi(self.dot_frac) <= 0.8, "KnifeFamily.dot_frac", self.dot_frac, "diameters <= 0.8 pitch")
+        check(
+            isinstance(self.n_segments, int) and 2 <= self.n_segments <= 200,
+            "KnifeFamily.n_segments",
+            self.n_segments,
+            "an int in [2, 200]",
+        )
+        check(
+            _range_hi(self.thickness_mm) < 0.2 * self.width_mm[0],
+            "KnifeFamily.thickness_mm",
+            self.thickness_mm,
+            "thin against the width",
+        )
+
+
+@dataclasses.dataclass
+class SceneParams(Config):
+    """Per-frame scene randomization: colours, smudges, lighting, background, clutter, camera mount pose.
+
+    Colour ranges are grey levels in ``[0, 1]``; ``tint`` is a per-channel colour jitter amplitude. The camera's
+    mounting tolerance is ``cam_pos_mm`` per axis and ``cam_rot_deg`` about a random axis (the pose of the camera
+    on the tool mount is known only to that tolerance).
+    """
+
+    blade_grey: Range = (0.55, 0.85)
+    tint: Range = (0.0, 0.12)
+    dot_contrast: Range = (0.65, 0.95)
+    dot_scale: Range = (0.85, 1.15)
+    smudge_frac: Range = (0.0, 0.15)
+    clamp_grey: Range = (0.05, 0.35)
+    background_grey: Range = (0.15, 0.85)
+    background_dist_mm: Range = (70.0, 95.0)  # background plane below the blade's mid-surface
+    texture_prob: float = 0.5
+    texture_scale: Range = (2.0, 12.0)  # texture repeats per 100 mm
+    clutter: Range = (0.0, 3.0)  # boxes on the background (count, rounded down)
+    clutter_size_mm: Range = (4.0, 20.0)
+    light_diffuse: Range = (0.45, 0.85)
+    light_ambient: Range = (0.09, 0.35)
+    light_offset_mm: Range = (0.0, 80.0)  # light position jitter (|each axis|)
+    light_elevation_deg: Range = (38.0, 90.0)
+    cam_pos_mm: Range = (0.0, 1.5)  # |per-axis| mount position error
+    cam_rot_deg: Range = (0.0, 0.75)  # mount rotation error about a random axis
+
+    def validate(self) -> None:
+        super().validate()
+        for f in dataclasses.fields(self):
+            if f.name != "texture_prob":
+                _check_range(f"SceneParams.{f.name}", getattr(self, f.name), 0.0)
+        for name in ("blade_grey", "dot_contrast", "smudge_frac", "clamp_grey", "background_grey"):
+            check(_range_hi(getattr(self, name)) <= 1.0, f"SceneParams.{name}", getattr(self, name), "values <= 1")
+        check(0.0 <= self.texture_prob <= 1.0, "SceneParams.texture_prob", self.texture_prob, "a probability")
+        check(self.background_dist_mm[0] >= 20.0, "SceneParams.background_dist_mm", self.background_dist_mm, ">= 20")
+
+
+@dataclasses.dataclass
+class SensorParams(Config):
+    """The camera model applied to the rendered frame on the device (8-bit levels, pixels).
+
+    Order: defocus (Gaussian, sigma px) → motion blur (a box of ``length`` px along a random direction) → exposure
+    ``255 (gain u + offset/255)^gamma`` → additive Gaussian noise (sigma, levels) → round and clip to uint8.
+    """
+
+    defocus_px: Range = (0.0, 1.1)
+    motion_px: Range = (0.0, 2.0)
+    gain: Range = (0.8, 1.2)
+    offset: Range = (-12.0, 12.0)
+    gamma: Range = (0.85, 1.15)
+    noise: Range = (0.0, 4.0)
+
+    def validate(self) -> None:
+        super().validate()
+        for f in dataclasses.fields(self):
+            lo = -255.0 if f.name == "offset" else 0.0
+            _check_range(f"SensorParams.{f.name}", getattr(self, f.name), lo)
+        check(self.gain[0] > 0 and self.gamma[0] > 0, "SensorParams.gain/gamma", (self.gain, self.gamma), "> 0")
+        check(_range_hi(self.defocus_px) <= 4.0, "SensorParams.defocus_px", self.defocus_px, "sigmas <= 4 px")
+        check(_range_hi(self.motion_px) <= 12.0, "SensorParams.motion_px", self.motion_px, "lengths <= 12 px")
+
+
+@dataclasses.dataclass
+class StreamProfile(Config):
+    """Everything a stream draws: knife family, scene, sensor and loads.
+
+    Attributes:
+        family: blade geometry ranges.
+        scene: scene randomization.
+        sensor: camera model.
+        phi_max_deg: tip angle the largest loads reach (as :func:`knife_net.sample_loads`).
+        beta_deg: force tilt range from ``+z_M`` toward ``−x_M``.
+        moment_frac: tip-moment share of the loads.
+    """
+
+    family: KnifeFamily = dataclasses.field(default_factory=KnifeFamily)
+    scene: SceneParams = dataclasses.field(default_factory=SceneParams)
+    sensor: SensorParams = dataclasses.field(default_factory=SensorParams)
+    phi_max_deg: float = PHI_MAX_DEG
+    beta_deg: tuple[float, float] = (-30.0, 45.0)
+    moment_frac: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        check(10.0 <= self.phi_max_deg <= 80.0, "StreamProfile.phi_max_deg", self.phi_max_deg, "in [10, 80] deg")
+        check(-60 <= self.beta_deg[0] <= self.beta_deg[1] <= 60, "StreamProfile.beta_deg", self.beta_deg, "in ±60")
+        check(0 <= self.moment_frac <= 1, "StreamProfile.moment_frac", self.moment_frac, "in [0, 1]")
+
+
+OOD_FAMILIES = ("camera", "geometry", "background", "photometric")
+"""The factor families of the out-of-distribution profiles ``ood_<family>``."""
+
+STREAM_PROFILES = ("train", "target", "none", *(f"ood_{f}" for f in OOD_FAMILIES))
+
+
+def stream_profile(name: str, knife: KnifeParams | None = None) -> StreamProfile:
+    """A named profile; ``knife`` replaces the target knife (:class:`KnifeParams` defaults) where one is used.
+
+    * ``train`` — the training distribution: the knife family, every scene and sensor range.
+    * ``target`` — the target knife (:class:`KnifeParams` defaults) under the training scene and sensor: the
+      in-distribution test set.
+    * ``ood_camera`` — the target knife with a camera mount error of 1.5–2.5 mm per axis and 0.75–1.25°
+      (training: ≤ 1.5 mm, ≤ 0.75°).
+    * ``ood_geometry`` — knives outside the family: length 86–92 or 108–114 mm, width 50–55 or 65–70 mm,
+      thickness 0.3–0.4 or 0.6–0.7 mm, pitch 4.3–5 or 7–7.7 mm, dots 30–35 % or 50–55 % of the pitch.
+    * ``ood_background`` — the target knife over a background 55–70 or 95–110 mm away, always textured at
+      0.5–2 or 12–20 repeats per 100 mm, with 3–5 clutter boxes of 20–30 mm.
+    * ``ood_photometric`` — the target knife under unseen light (diffuse 0.9–1.1, ambient 0.02–0.08, elevation
+      15–35°, tint 0.12–0.2), 15–25 % of the dots under plaster, stronger defocus (1.1–1.8 px), motion blur
+      (2–3.5 px) and noise (4–7 levels), exposure gain 0.65–0.8 or 1.2–1.35.
+    * ``none`` — the target knife, fixed mid-range scene, no sensor effects (for tests and references).
+    """
+    target = KnifeFamily.single(knife or KnifeParams())
+    if name == "train":
+        return StreamProfile()
+    if name == "target":
+        return StreamProfile(family=target)
+    if name == "ood_camera":
+        return StreamProfile(family=target, scene=SceneParams(cam_pos_mm=(1.5, 2.5), cam_rot_deg=(0.75, 1.25)))
+    if name == "ood_geometry":
+        return StreamProfile(
+            family=KnifeFamily(
+                length_mm=(86.0, 92.0, 108.0, 114.0),
+                width_mm=(50.0, 55.0, 65.0, 70.0),
+                thickness_mm=(0.3, 0.4, 0.6, 0.7),
+                dot_pitch_mm=(4.3, 5.0, 7.0, 7.7),
+                dot_frac=(0.3, 0.35, 0.5, 0.55),
+            )
+        )
+    if name == "ood_background":
+        return StreamProfile(
+            family=target,
+            scene=SceneParams(
+                background_dist_mm=(55.0, 70.0, 95.0, 110.0),
+                texture_prob=1.0,
+                texture_scale=(0.5, 2.0, 12.0, 20.0),
+                clutter=(3.0, 5.99),
+                clutter_size_mm=(20.0, 30.0),
+            ),
+        )
+    if name == "ood_photometric":
+        return StreamProfile(
+            family=target,
+            scene=SceneParams(
+                light_diffuse=(0.9, 1.1),
+                light_ambient=(0.02, 0.08),
+                light_elevation_deg=(15.0, 35.0),
+                tint=(0.12, 0.2),
+                smudge_frac=(0.15, 0.25),
+            ),
+            sensor=SensorParams(
+                defocus_px=(1.1, 1.8), motion_px=(2.0, 3.5), noise=(4.0, 7.0), gain=(0.65, 0.8, 1.2, 1.35)
+            ),
+        )
+    if name == "none":
+        z = lambda v: (v, v)  # noqa: E731
+        return StreamProfile(
+            family=target,
+            scene=SceneParams(
+                blade_grey=z(0.7),
+                tint=z(0.0),
+                dot_contrast=z(0.9),
+                dot_scale=z(1.0),
+                smudge_frac=z(0.0),
+                clamp_grey=z(0.15),
+                background_grey=z(0.45),
+                background_dist_mm=z(80.0),
+                texture_prob=0.0,
+                clutter=z(0.0),
+                light_diffuse=z(0.6),
+                light_ambient=z(0.25),
+                light_offset_mm=z(0.0),
+                light_elevation_deg=z(70.0),
+                cam_pos_mm=z(0.0),
+                cam_rot_deg=z(0.0),
+            ),
+            sensor=SensorParams(
+                defocus_px=z(0.0), motion_px=z(0.0), gain=z(1.0), offset=z(0.0), gamma=z(1.0), noise=z(0.0)
+            ),
+        )
+    raise ValueError(f"stream profile {name!r}: expected one of {STREAM_PROFILES}")
+
+
+# ------------------------------------------------------------------------------------------------ the template
+_N_TEXTURES = 4
+_DOT_H = 2e-6  # m, dots stand this proud of the back face
+_HIDE = 1e-7  # m, size of an unused slot (inside the blade)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Slots:
+    """Dot-slot layout of the template: ``KX`` slots along x and ``NY`` across, per link (link 0 = clamp side)."""
+
+    kx: int
+    ny: int
+    nx: int  # most dots along the blade
+
+    @classmethod
+    def for_families(cls, families: list[KnifeFamily]) -> _Slots:
+        kx = ny = nx = 1
+        for f in families:
+            L_max, p_min = _range_hi(f.length_mm), float(f.dot_pitch_mm[0])
+            ell_max = L_max / f.n_segments
+            kx = max(kx, int(math.floor(ell_max / p_min)) + 1)
+            ny = max(ny, int(math.floor(_range_hi(f.width_mm) / p_min)) + 1)
+            nx = max(nx, int(math.ceil(L_max / p_min)) + 1)
+        return cls(kx, ny, nx)
+
+
+def build_template_mjcf(family: KnifeFamily, camera: CameraParams, slots: _Slots, n_clutter: int) -> str:
+    """MJCF of the family's template: the nominal blade chain, ``(N + 1)·KX·NY`` dot slots, clutter, textures.
+
+    Geom names as :func:`knife_net.build_mjcf` (``clamp``, ``blade_root``, ``blade_<j>``, ``background``) plus
+    ``dot_<j>_<k>`` (slot ``k`` of link ``j``) and ``clutter_<i>``; materials ``bgmat_<i>``.
+    """
+    knife = family.nominal()
+    N = family.n_segments
+    L, b, t = knife.length_mm * 1e-3, knife.width_mm * 1e-3, knife.thickness_mm * 1e-3
+    ell = L / N
+    k = knife.ei_nm2 / ell
+    damping = k * _STEP_DT / _RELAX
+    gattr = 'contype="0" conaffinity="0"'
+    n_slot = slots.kx * slots.ny
+
+    def dots(j: int) -> str:
+        return "\n".join(
+            f'<geom name="dot_{j}_{s}" type="cylinder" size="{_HIDE} {_HIDE}" pos="0 0 0" rgba="0 0 0 1" '
+            f'mass="0" {gattr}/>'
+            for s in range(n_slot)
+        )
+
+    def link(j: int) -> str:
+        x1x0 = ell if j < N else 0.5 * ell
+        half = 0.5 * (x1x0 + 0.5 * t)
+        child = (
+            link(j + 1)
+            if j < N
+            else f'<body name="tip" pos="{0.5 * ell:.6g} 0 0"><inertial pos="0 0 0" mass="1e-6" '
+            'diaginertia="1e-12 1e-12 1e-12"/></body>'
+        )
+        return (
+            f'<body name="seg_{j}" pos="{(0.5 * ell if j == 1 else ell):.6g} 0 0">\n'
+            f'<joint name="hinge_{j}" type="hinge" axis="0 -1 0" stiffness="{k:.9g}" damping="{damping:.9g}"/>\n'
+            f'<geom name="blade_{j}" type="box" size="{half:.6g} {0.5 * b:.6g} {0.5 * t:.6g}" '
+            f'pos="{x1x0 - half:.6g} 0 0" rgba="0.7 0.7 0.7 1" density="7850" {gattr}/>\n'
+            f"{dots(j)}\n{child}\n</body>"
+        )
+
+    T = camera.T_mount_cam()
+    cq, cp = _mj_cam_quat(T), T[:3, 3]
+    W, H = camera.width, camera.height
+    Kc = camera.intrinsics()
+    clutter = "\n".join(
+        f'<geom name="clutter_{i}" type="box" size="{_HIDE} {_HIDE} {_HIDE}" pos="0 0 -1" rgba="0.5 0.5 0.5 1" '
+        f"{gattr}/>"
+        for i in range(n_clutter)
+    )
+    builtin = [
+        ("checker", 'rgb1="1 1 1" rgb2="0.45 0.45 0.45"'),
+        ("gradient", 'rgb1="1 1 1" rgb2="0.3 0.3 0.3"'),
+        ("flat", 'rgb1="0.8 0.8 0.8" mark="random" random="0.25" markrgb="0.3 0.3 0.3"'),
+        ("checker", 'rgb1="0.9 0.9 0.9" rgb2="0.6 0.6 0.6" mark="edge" markrgb="0.2 0.2 0.2"'),
+    ][:_N_TEXTURES]
+    assets = "\n".join(
+        f'<texture name="bgtex_{i}" type="2d" builtin="{kind}" {attrs} width="64" height="64"/>\n'
+        f'<material name="bgmat_{i}" texture="bgtex_{i}" texrepeat="4 4" texuniform="true"/>'
+        for i, (kind, attrs) in enumerate(builtin)
+    )
+    root_half = 0.25 * ell
+    return f"""<mujoco model="knife_family">
+  <compiler angle="radian"/>
+  <option timestep="{_STEP_DT}" integrator="Euler" gravity="0 0 0" iterations="1" ls_iterations="1">
+    <flag contact="disable" gravity="disable" constraint="disable" warmstart="disable"/>
+  </option>
+  <visual><map znear="0.01" zfar="5"/></visual>
+  <asset>
+{assets}
+  </asset>
+  <worldbody>
+    <light name="key" pos="0.05 0.12 0.25" dir="0 -0.4 -1" directional="false" diffuse="0.7 0.7 0.7"
+      ambient="0.25 0.25 0.25" specular="0.1 0.1 0.1" castshadow="false"/>
+    <camera name="mount_cam" pos="{cp[0]:.6g} {cp[1]:.6g} {cp[2]:.6g}"
+      quat="{cq[0]:.9g} {cq[1]:.9g} {cq[2]:.9g} {cq[3]:.9g}"
+      resolution="{W} {H}" sensorsize="{W} {H}" focal="{Kc[0, 0]:.9g} {Kc[1, 1]:.9g}"
+      principal="{0.5 * W - Kc[0, 2] - 0.5:.9g} {0.5 * H - Kc[1, 2] - 0.5:.9g}"/>
+    <geom name="background" type="box" size="0.5 0.5 0.005" pos="0.05 0 {_BACKGROUND_Z - 0.005}"
+      rgba="0.45 0.42 0.38 1" {gattr}/>
+    {clutter}
+    <geom name="clamp" type="box" size="{0.5 * _CLAMP_LEN} {0.5 * b + 0.005} {0.5 * (_CLAMP_TOP + 0.01)}"
+      pos="{-0.5 * _CLAMP_LEN} 0 {0.5 * (_CLAMP_TOP - 0.01)}" rgba="0.15 0.15 0.17 1" {gattr}/>
+    <geom name="blade_root" type="box" size="{root_half + 0.5 * t} {0.5 * b} {0.5 * t}" pos="{root_half} 0 0"
+      rgba="0.7 0.7 0.7 1" {gattr}/>
+    {dots(0)}
+    {link(1)}
+  </worldbody>
+</mujoco>"""
+
+
+_BATCHED = (
+    "body_pos",
+    "jnt_stiffness",
+    "dof_damping",
+    "geom_size",
+    "geom_pos",
+    "geom_quat",
+    "geom_rgba",
+    "geom_matid",
+    "mat_rgba",
+    "mat_texrepeat",
+    "light_pos",
+    "light_dir",
+    "light_diffuse",
+    "light_ambient",
+    "cam_pos",
+    "cam_quat",
+)
+
+
+class KnifeStream:
+    """Batches of simulated knife frames and labels on the device (see the module docstring).
+
+    Args:
+        profile: a :class:`StreamProfile` or a profile name (:func:`stream_profile`).
+        camera: the mount camera (its nominal pose; the scene adds the mounting tolerance).
+        batch: worlds ``B`` simulated together; a call of :meth:`next` returns ``B · frames_per_state`` frames.
+        frames_per_state: renders of each settled state (scene and camera redrawn).
+        device: ``cpu``/``cuda``/``auto``/``None`` (:func:`cfw_learn.resolve_device`).
+        seed: base seed; batch ``k`` draws from ``torch.Generator`` seeded ``seed · 2**20 + k``.
+        preprocess: if given, :meth:`next` also returns the network input (``DevicePreprocess`` on the frames).
+        settle_steps: fixed quasi-static steps per state (32: labels within 2e-5 mm of a 200-step settle at
+            the extreme force tilts).
+        n_clutter: clutter boxes in the template (the scene draws how many show).
+        extra_families: further families whose geometry the template must hold (e.g. an OOD profile's), so that
+            :meth:`set_profile` can switch to them.
+    """
+
+    def __init__(
+        self,
+        profile: StreamProfile | str = "train",
+        camera: CameraParams | None = None,
+        batch: int = 256,
+        frames_per_state: int = 1,
+        device: str | None = None,
+        seed: int = 0,
+        preprocess: PreprocessParams | None = None,
+        settle_steps: int = 32,
+        n_clutter: int = 6,
+        extra_families: list[KnifeFamily] | None = None,
+    ) -> None:
+        self._wp = wp = warp_module()
+        import mujoco_warp as mjw
+
+        self._mjw = mjw
+        self.profile = stream_profile(profile) if isinstance(profile, str) else profile
+        self.profile.validate()
+        self.camera = camera or CameraParams()
+        self.camera.validate()
+        check(isinstance(batch, int) and batch >= 1, "batch", batch, "an int >= 1")
+        check(isinstance(frames_per_state, int) and frames_per_state >= 1, "frames_per_state", frames_per_state, ">= 1")
+        check(isinstance(settle_steps, int) and settle_steps >= 4, "settle_steps", settle_steps, "an int >= 4")
+        check(isinstance(seed, int) and seed >= 0, "seed", seed, "an int >= 0")
+        check(isinstance(n_clutter, int) and 0 <= n_clutter <= 32, "n_clutter", n_clutter, "an int in [0, 32]")
+        self.B, self.F, self.seed, self.settle_steps = batch, frames_per_state, seed, settle_steps
+        self.n_clutter = n_clutter
+        self.device = resolve_device(device)
+        self.tdev = self.device.torch
+        fams = [self.profile.family, *(extra_families or [])]
+        for f in fams:
+            f.validate()
+        self.slots = _Slots.for_families(fams)
+        self.N = self.profile.family.n_segments
+        if any(f.n_segments != self.N for f in fams):
+            raise ValueError("all families of one stream must have the same n_segments")
+        self.mjm = mujoco.MjModel.from_xml_string(build_template_mjcf(fams[0], self.camera, self.slots, n_clutter))
+        self._index_model()
+        mjd = mujoco.MjData(self.mjm)
+        mujoco.mj_forward(self.mjm, mjd)
+        with wp.ScopedDevice(self.device.warp):
+            self.m = mjw.put_model(self.mjm, batch_sizes={f: batch for f in _BATCHED})
+            self.d = mjw.put_data(self.mjm, mjd, nworld=batch)
+            if hasattr(self.m.opt, "warn_overflow"):
+                self.m.opt.warn_overflow = 0
+            self.rc = mjw.create_render_context(
+                self.mjm,
+                nworld=batch,
+                cam_res=(self.camera.width, self.camera.height),
+                render_rgb=True,
+                render_depth=True,
+                use_textures=True,
+                use_shadows=False,
+                enable_specular=False,
+                enable_emission=False,
+                enable_backface_culling=False,
+            )
+            H, W = self.camera.height, self.camera.width
+            self._rgb8 = wp.zeros((batch, H * W * 3), dtype=wp.uint8)
+            self._depth16 = wp.zeros((batch, H * W), dtype=wp.uint16)
+        t = lambda a: wp.to_torch(a)  # noqa: E731  (zero-copy views of the device arrays)
+        self._f = {name: t(getattr(self.m, name)) for name in _BATCHED}
+        self._xfrc, self._qpos, self._qvel = t(self.d.xfrc_applied), t(self.d.qpos), t(self.d.qvel)
+        self._xpos, self._xquat = t(self.d.xpos), t(self.d.xquat)
+        self._rgb_t = t(self._rgb8).view(batch, H, W, 3)
+        self._depth_t = t(self._depth16).view(batch, H, W)
+        self.gen = torch.Generator(device=self.tdev)
+        self.k = 0
+        self._graph = None
+        self.preprocess = preprocess
+        self._pre = DevicePreprocess(preprocess, H, W).to(self.tdev) if preprocess is not None else None
+        betas = tuple(np.linspace(-30.0, 45.0, 6).round(6))
+        self._beta_tab = torch.as_tensor(betas, dtype=torch.float64, device=self.tdev)
+        self._amax_tab = torch.as_tensor(_alpha_max_table(float(self.profile.phi_max_deg), betas), device=self.tdev)
+        self.T_mount_cam = torch.as_tensor(self.camera.T_mount_cam(), dtype=torch.float64, device=self.tdev)
+        self.geometry: dict[str, torch.Tensor] = {}
+        self.timer: dict[str, float] | None = None
+
+    # ------------------------------------------------------------------------------------------- set-up
+    def _index_model(self) -> None:
+        m = self.mjm
+        name = lambda t, i: mujoco.mj_id2name(m, t, i) or ""  # noqa: E731
+        g = {name(mujoco.mjtObj.mjOBJ_GEOM, i): i for i in range(m.ngeom)}
+        b = {name(mujoco.mjtObj.mjOBJ_BODY, i): i for i in range(m.nbody)}
+        N, n_slot = self.N, self.slots.kx * self.slots.ny
+        dev = self.tdev
+        idx = lambda names: torch.as_tensor([g[n] for n in names], dtype=torch.long, device=dev)  # noqa: E731
+        self._gid = {
+            "blade": idx([f"blade_{j}" for j in range(1, N + 1)]),
+            "root": g["blade_root"],
+            "clamp": g["clamp"],
+            "background": g["background"],
+            "dots": idx([f"dot_{j}_{s}" for j in range(N + 1) for s in range(n_slot)]),
+            "clutter": idx([f"clutter_{i}" for i in range(self.n_clutter)]),
+        }
+        self._bid = {"segs": torch.as_tensor([b[f"seg_{j}"] for j in range(1, N + 1)], device=dev), "tip": b["tip"]}
+        self.tip_body = b["tip"]
+
+    def set_profile(self, profile: StreamProfile | str) -> None:
+        """Switch what the next batches draw (the template must hold its family: ``extra_families``)."""
+        p = stream_profile(profile) if isinstance(profile, str) else profile
+        p.validate()
+        need = _Slots.for_families([p.family])
+        if need.kx > self.slots.kx or need.ny > self.slots.ny or need.nx > self.slots.nx:
+            raise ValueError(f"profile's family needs dot slots {need}, the template has {self.slots}")
+        if p.family.n_segments != self.N:
+            raise ValueError(f"profile's n_segments {p.family.n_segments} != the template's {self.N}")
+        self.profile = p
+        if p.phi_max_deg != float(self._amax_phi):
+            betas = tuple(self._beta_tab.tolist())
+            self._amax_tab = torch.as_tensor(_alpha_max_table(float(p.phi_max_deg), betas), device=self.tdev)
+
+    @property
+    def _amax_phi(self) -> float:
+        return self.profile.phi_max_deg
+
+    # ------------------------------------------------------------------------------------------- geometry
+    def _draw_geometry(self) -> dict[str, torch.Tensor]:
+        f, B, g = self.profile.family, self.B, self.gen
+        L, b, t = (_draw(r, (B,), g) for r in (f.length_mm, f.width_mm, f.thickness_mm))
+        E = _draw(f.youngs_gpa, (B,), g)
+        p = _draw(f.dot_pitch_mm, (B,), g)
+        d = _draw(f.dot_frac, (B,), g) * p
+        return {"length_mm": L, "width_mm": b, "thickness_mm": t, "youngs_gpa": E, "dot_pitch_mm": p, "dot_mm": d}
+
+    def _apply_geometry(self, geo: dict[str, torch.Tensor]) -> None:
+        """Write one knife per world into the batched model fields (blade chain, stiffness, damping, dot grid)."""
+        N, B, f = self.N, self.B, self._f
+        L, b, t = geo["length_mm"] * 1e-3, geo["width_mm"] * 1e-3, geo["thickness_mm"] * 1e-3
+        ell = L / N
+        EI = geo["youngs_gpa"] * 1e9 * b * t**3 / 12.0
+        k = EI / ell
+        f["jnt_stiffness"].copy_(k[:, None].expand(B, N))
+        f["dof_damping"].copy_((k * _STEP_DT / _RELAX)[:, None].expand(B, N))
+        bp = f["body_pos"]
+        segs = self._bid["segs"]
+        off = ell[:, None].expand(B, N).clone()
+        off[:, 0] = 0.5 * ell
+        bp[:, segs, 0] = off.to(bp.dtype)
+        bp[:, self._bid["tip"], 0] = (0.5 * ell).to(bp.dtype)
+        gs, gp = f["geom_size"], f["geom_pos"]
+        span = ell[:, None].expand(B, N).clone()
+        span[:, -1] = 0.5 * ell
+        half = 0.5 * (span + 0.5 * t[:, None])
+        bl = self._gid["blade"]
+        gs[:, bl] = torch.stack([half, (0.5 * b)[:, None].expand(B, N), (0.5 * t)[:, None].expand(B, N)], -1).to(
+            gs.dtype
+        )
+        gp[:, bl, 0] = (span - half).to(gp.dtype)
+        rh = 0.25 * ell
+        gs[:, self._gid["root"]] = torch.stack([rh + 0.5 * t, 0.5 * b, 0.5 * t], -1).to(gs.dtype)
+        gp[:, self._gid["root"], 0] = rh.to(gp.dtype)
+        gs[:, self._gid["clamp"], 1] = (0.5 * b + 0.005).to(gs.dtype)
+        # Dot grid → slots. Dot (ix, iy) at x = (ix + ½)p, y = (iy − (ny − 1)/2)p; link j = round(x/ℓ) owns it.
+        sl = self.slots
+        p, r = geo["dot_pitch_mm"] * 1e-3, 0.5 * geo["dot_mm"] * 1e-3
+        ix = torch.arange(sl.nx, device=self.tdev, dtype=torch.float64)
+        x = (ix[None] + 0.5) * p[:, None]  # (B, NX)
+        ok_x = x < (L - r - 1e-9)[:, None]
+        j = torch.clamp(torch.floor(x / ell[:, None] + 0.5), 0, N).long()
+        first = torch.ones_like(j, dtype=torch.bool)
+        first[:, 1:] = j[:, 1:] != j[:, :-1]
+        ar = torch.arange(sl.nx, device=self.tdev).expand(B, -1)
+        start = torch.cummax(torch.where(first, ar, torch.zeros_like(ar)), 1).values
+        kx = ar - start
+        ny = torch.floor((b - 2 * r) / p + 1e-9).long() + 1  # (B,)
+        iy = torch.arange(sl.ny, device=self.tdev)
+        y = (iy[None].double() - 0.5 * (ny[:, None].double() - 1)) * p[:, None]  # (B, NY)
+        ok = ok_x[:, :, None] & (kx < sl.kx)[:, :, None] & (iy[None, None] < ny[:, None, None])  # (B, NX, NY)
+        x0 = torch.where(j == 0, torch.zeros_like(x), (j.double() - 0.5) * ell[:, None])
+        slot = (j * sl.kx + kx.clamp_max(sl.kx - 1))[:, :, None] * sl.ny + iy[None, None]  # (B, NX, NY)
+        n_tot = (N + 1) * sl.kx * sl.ny
+        pos = torch.zeros(B, n_tot, 3, dtype=torch.float64, device=self.tdev)
+        size = torch.full((B, n_tot, 3), _HIDE, dtype=torch.float64, device=self.tdev)
+        lx = (x - x0)[:, :, None].expand(-1, -1, sl.ny)
+        ly = y[:, None, :].expand(-1, sl.nx, -1)
+        val = torch.stack([lx, ly, (0.5 * t)[:, None, None].expand_as(lx)], -1)
+        flat = torch.where(ok, slot, torch.full_like(slot, n_tot)).reshape(B, -1)  # n_tot = dump slot
+        pos_ext = torch.zeros(B, n_tot + 1, 3, dtype=torch.float64, device=self.tdev)
+        pos_ext.scatter_(1, flat[..., None].expand(-1, -1, 3), val.reshape(B, -1, 3))
+        pos = pos_ext[:, :n_tot]
+        used = torch.zeros(B, n_tot + 1, dtype=torch.bool, device=self.tdev)
+        used.scatter_(1, flat, True)
+        used = used[:, :n_tot]
+        size[..., 0] = torch.where(used, r[:, None], _HIDE)
+        size[..., 1] = torch.where(used, _DOT_H, _HIDE)
+        pos = torch.where(used[..., None], pos, 0.0)
+        dots = self._gid["dots"]
+        gs[:, dots] = size.to(gs.dtype)
+        gp[:, dots] = pos.to(gp.dtype)
+        self._dot_used = used
+        self._dot_r = r
+        self.geometry = geo
+
+    # ------------------------------------------------------------------------------------------- loads, physics
+    def _draw_loads(self, geo: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        B, g, pr = self.B, self.gen, self.profile
+        beta = _draw(pr.beta_deg, (B,), g)
+        amax = _interp(beta, self._beta_tab, self._amax_tab)
+        alpha = _draw((0.0, 1.0), (B,), g) * amax
+        mu = _draw((-1.0, 1.0), (B,), g) * pr.moment_frac * alpha
+        L = geo["length_mm"] * 1e-3
+        EI = geo["youngs_gpa"] * 1e9 * (geo["width_mm"] * 1e-3) * (geo["thickness_mm"] * 1e-3) ** 3 / 12.0
+        F = alpha * EI / L**2
+        br = torch.deg2rad(beta)
+        return {
+            "fx_n": -F * torch.sin(br),
+            "fz_n": F * torch.cos(br),
+            "moment_nm": mu * EI / L,
+            "alpha": alpha,
+            "beta_deg": beta,
+            "mu": mu,
+        }
+
+    def _settle(self, loads: dict[str, torch.Tensor]) -> None:
+        xf = self._xfrc
+        xf.zero_()
+        xf[:, self.tip_body, 0] = loads["fx_n"].to(xf.dtype)
+        xf[:, self.tip_body, 2] = loads["fz_n"].to(xf.dtype)
+        xf[:, self.tip_body, 4] = (-loads["moment_nm"]).to(xf.dtype)
+        self._qpos.zero_()
+        self._qvel.zero_()
+        wp, mjw = self._wp, self._mjw
+        with wp.ScopedDevice(self.device.warp):
+            if self.device.is_cuda:
+                if self._graph is None:
+                    self._physics()  # load every module first
+                    with wp.ScopedCapture() as cap:
+                        self._physics()
+                    self._graph = cap.graph
+                    self._qpos.zero_()
+                    self._qvel.zero_()
+                wp.capture_launch(self._graph)
+            else:
+                self._physics()
+        del mjw
+
+    def _physics(self) -> None:
+        mjw = self._mjw
+        for _ in range(self.settle_steps):
+            mjw.step(self.m, self.d)
+        mjw.kinematics(self.m, self.d)
+        mjw.com_pos(self.m, self.d)
+
+    def labels(self) -> torch.Tensor:
+        """``(B, 3)`` float64 ``[dx_mm, dz_mm, dphi_deg]`` of the current state (the tip of the centreline)."""
+        p = self._xpos[:, self.tip_body].double()
+        q = self._xquat[:, self.tip_body].double()  # w x y z
+        w, x, y, z = q.unbind(-1)
+        r00 = 1 - 2 * (y * y + z * z)
+        r20 = 2 * (x * z - w * y)
+        L = self.geometry["length_mm"]
+        return torch.stack([L - p[:, 0] * 1e3, p[:, 2] * 1e3, torch.rad2deg(torch.atan2(r20, r00))], -1)
+
+    # ------------------------------------------------------------------------------------------- scene
+    def _draw_scene(self) -> dict[str, torch.Tensor]:
+        """Draw and write one scene per world (colours, smudges, background, clutter, light, camera)."""
+        sc, B, g, f, dev = self.profile.scene, self.B, self.gen, self._f, self.tdev
+        u = lambda r, shape=(B,): _draw(r, shape, g)  # noqa: E731
+        sym = lambda r, shape=(B,): u(r, shape) * (2 * (torch.rand(shape, generator=g, device=dev) < 0.5) - 1)  # noqa: E731
+        rgba = f["geom_rgba"]
+        tint = u(sc.tint)
+        grey = u(sc.blade_grey)
+        blade = (grey[:, None] + tint[:, None] * (2 * torch.rand(B, 3, generator=g, device=dev) - 1)).clamp(0, 1)
+        rgba[:, self._gid["blade"], :3] = blade[:, None].to(rgba.dtype)
+        rgba[:, self._gid["root"], :3] = blade.to(rgba.dtype)
+        contrast = u(sc.dot_contrast)
+        dot_col = blade * (1 - contrast[:, None])
+        plaster = (
+            0.75
+            + 0.17 * torch.rand(B, 1, generator=g, device=dev)
+            + 0.03 * (2 * torch.rand(B, 3, generator=g, device=dev) - 1)
+        ).clamp(0, 1)
+        frac = u(sc.smudge_frac)
+        hidden = torch.rand(self._dot_used.shape, generator=g, device=dev) < frac[:, None]
+        rgba[:, self._gid["dots"], :3] = torch.where(hidden[..., None], plaster[:, None], dot_col[:, None]).to(
+            rgba.dtype
+        )
+        scale = u(sc.dot_scale)
+        gs = f["geom_size"]
+        r = torch.where(self._dot_used, (self._dot_r * scale)[:, None], _HIDE)
+        gs[:, self._gid["dots"], 0] = r.to(gs.dtype)
+        rgba[:, self._gid["clamp"], :3] = u(sc.clamp_grey)[:, None].to(rgba.dtype)
+        bg = (u(sc.background_grey)[:, None] + 0.05 * (2 * torch.rand(B, 3, generator=g, device=dev) - 1)).clamp(0, 1)
+        rgba[:, self._gid["background"], :3] = bg.to(rgba.dtype)
+        bgz = -u(sc.background_dist_mm) * 1e-3
+        gp = f["geom_pos"]
+        gp[:, self._gid["background"], 2] = (bgz - 0.005).to(gp.dtype)
+        textured = torch.rand(B, generator=g, device=dev) < sc.texture_prob
+        tex = torch.randint(0, _N_TEXTURES, (B,), generator=g, device=dev)
+        f["geom_matid"][:, self._gid["background"]] = torch.where(textured, tex, -1).to(f["geom_matid"].dtype)
+        mat = f["mat_rgba"]
+        mat[:, :, :3] = bg[:, None].to(mat.dtype) * 1.4
+        mat[:, :, 3] = 1.0
+        rep = u(sc.texture_scale) * 10.0  # repeats per metre with texuniform
+        f["mat_texrepeat"][:] = rep[:, None, None].to(f["mat_texrepeat"].dtype)
+        # clutter boxes lying on the background, inside the camera's view of it
+        nc = self.n_clutter
+        if nc:
+            cl = self._gid["clutter"]
+            count = torch.floor(u(sc.clutter)).clamp(0, nc)
+            show = torch.arange(nc, device=dev)[None] < count[:, None]
+            half = 0.5e-3 * u(sc.clutter_size_mm, (B, nc, 3))
+            half[..., 2] = half[..., 2] * 0.5
+            cx = -0.03 + 0.19 * torch.rand(B, nc, generator=g, device=dev)
+            cy = -0.08 + 0.16 * torch.rand(B, nc, generator=g, device=dev)
+            pos = torch.stack([cx, cy, bgz[:, None] + half[..., 2]], -1)
+            gs[:, cl] = torch.where(show[..., None], half, _HIDE).to(gs.dtype)
+            away = torch.tensor([0.0, 0.0, -1.0], device=dev, dtype=torch.float64)
+            gp[:, cl] = torch.where(show[..., None], pos, away).to(gp.dtype)
+            yaw = math.pi * torch.rand(B, nc, generator=g, device=dev)
+            quat = torch.stack([torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)], -1)
+            f["geom_quat"][:, cl] = quat.to(f["geom_quat"].dtype)
+            col = torch.rand(B, nc, 3, generator=g, device=dev)
+            rgba[:, cl, :3] = col.to(rgba.dtype)
+        # light: a point light above the blade, aimed at its centre
+        L = self.geometry["length_mm"] * 1e-3
+        centre = torch.stack([0.5 * L, torch.zeros_like(L), torch.zeros_like(L)], -1)
+        elev = torch.deg2rad(u(sc.light_elevation_deg))
+        azim = 2 * math.pi * torch.rand(B, generator=g, device=dev)
+        lpos = centre + 0.25 * torch.stack([elev.cos() * azim.cos(), elev.cos() * azim.sin(), elev.sin()], -1)
+        flat = torch.tensor([1.0, 1.0, 0.3], device=dev, dtype=torch.float64)
+        lpos = lpos + 1e-3 * sym(sc.light_offset_mm, (B, 3)) * flat
+        ldir = centre - lpos
+        ldir = ldir / ldir.norm(dim=-1, keepdim=True)
+        jitter = 1 + tint[:, None] * (2 * torch.rand(B, 3, generator=g, device=dev) - 1)
+        diffuse = u(sc.light_diffuse)[:, None] * jitter.clamp(0, 2)
+        ambient = u(sc.light_ambient)[:, None].expand(B, 3)
+        f["light_pos"][:, 0] = lpos.to(f["light_pos"].dtype)
+        f["light_dir"][:, 0] = ldir.to(f["light_dir"].dtype)
+        f["light_diffuse"][:, 0] = diffuse.to(f["light_diffuse"].dtype)
+        f["light_ambient"][:, 0] = ambient.to(f["light_ambient"].dtype)
+        # camera mount pose within the tolerance
+        dp = 1e-3 * sym(sc.cam_pos_mm, (B, 3))
+        axis = torch.randn(B, 3, generator=g, device=dev, dtype=torch.float64)
+        axis = axis / axis.norm(dim=-1, keepdim=True)
+        ang = torch.deg2rad(sym(sc.cam_rot_deg))
+        Rj = _axis_angle(axis * ang[:, None])
+        R = Rj @ self.T_mount_cam[:3, :3]
+        pos = self.T_mount_cam[:3, 3] + dp
+        f["cam_pos"][:, 0] = pos.to(f["cam_pos"].dtype)
+        f["cam_quat"][:, 0] = _mj_cam_quat_t(R).to(f["cam_quat"].dtype)
+        with self._wp.ScopedDevice(self.device.warp):
+            self._mjw.camlight(self.m, self.d)
+        return {
+            "blade_grey": grey,
+            "dot_contrast": contrast,
+            "smudge_frac": frac,
+            "textured": textured.double(),
+            "light_elev_deg": torch.rad2deg(elev),
+            "cam_dx_mm": dp[:, 0] * 1e3,
+            "cam_dy_mm": dp[:, 1] * 1e3,
+            "cam_dz_mm": dp[:, 2] * 1e3,
+            "cam_rot_deg": torch.rad2deg(ang),
+            "cam_rx_deg": torch.rad2deg(ang) * axis[:, 0],
+            "cam_ry_deg": torch.rad2deg(ang) * axis[:, 1],
+            "cam_rz_deg": torch.rad2deg(ang) * axis[:, 2],
+            "background_mm": -bgz * 1e3,
+        }
+
+    # ------------------------------------------------------------------------------------------- render + sensor
+    def _render(self) -> None:
+        wp, mjw = self._wp, self._mjw
+        with wp.ScopedDevice(self.device.warp):
+            mjw.refit_bvh(self.m, self.d, self.rc)
+            mjw.render(self.m, self.d, self.rc)
+            wp.launch(
+                _pack_kernel(),
+                dim=(self.B, self.camera.height * self.camera.width),
+                inputs=[self.rc.rgb_data, self.rc.depth_data, 1e3],
+                outputs=[self._rgb8, self._depth16],
+            )
+
+    def _sensor(self, rgb: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Camera model on a uint8 ``(B, H, W, 3)`` batch → uint8 (see :class:`SensorParams`)."""
+        from ._train import gaussian_blur_batch
+
+        s, B, g, dev = self.profile.sensor, rgb.shape[0], self.gen, self.tdev
+        u = lambda r: _draw(r, (B,), g, torch.float32)  # noqa: E731
+        x = rgb.permute(0, 3, 1, 2).float() * (1.0 / 255.0)
+        defocus, motion = u(s.defocus_px), u(s.motion_px)
+        if float(_range_hi(s.defocus_px)) > 0.05:
+            x = gaussian_blur_batch(x, defocus)
+        if float(_range_hi(s.motion_px)) > 0.05:
+            x = _motion_blur(x, motion, 2 * math.pi * torch.rand(B, generator=g, device=dev))
+        gain, offset, gamma, noise = u(s.gain), u(s.offset), u(s.gamma), u(s.noise)
+        x = (x * gain.view(B, 1, 1, 1) + (offset / 255.0).view(B, 1, 1, 1)).clamp(0, 1) ** gamma.view(B, 1, 1, 1)
+        x = x * 255.0 + noise.view(B, 1, 1, 1) * torch.randn(x.shape, generator=g, device=dev)
+        out = x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+        return out, {
+            "defocus_px": defocus,
+            "motion_px": motion,
+            "gain": gain,
+            "offset": offset,
+            "gamma": gamma,
+            "noise": noise,
+        }
+
+    # ------------------------------------------------------------------------------------------- the stream
+    def next(self, depth: bool = False) -> dict[str, Any]:
+        """The next ``B · frames_per_state`` frames (state-major: frame ``f`` of state ``i`` is row ``f·B + i``).
+
+        Returns a dict of device tensors: ``frames`` uint8 ``(n, H, W, 3)`` (after the sensor model), ``labels``
+        float32 ``(n, 3)`` (mm, mm, deg), ``x`` (network input, when ``preprocess`` was given) float32
+        ``(n, 3, S, S)``, ``depth`` uint16 ``(n, H, W)`` mm (clean, when ``depth``), ``state`` int64 ``(n,)`` (the
+        index of the state within the stream: ``k·B + i``), ``params``: per-frame columns (geometry, loads,
+        scene, sensor) as float64 tensors.
+        """
+        t = self._tick
+        if self.timer is not None:
+            t("_start")
+        self.gen.manual_seed(self.seed * (1 << 20) + self.k)
+        geo = self._draw_geometry()
+        self._apply_geometry(geo)
+        loads = self._draw_loads(geo)
+        t("geometry")
+        self._settle(loads)
+        labels = self.labels().float()
+        t("physics")
+        frames, depths, xs, cols = [], [], [], []
+        for _ in range(self.F):
+            scene = self._draw_scene()
+            t("scene")
+            self._render()
+            t("render")
+            img, sens = self._sensor(self._rgb_t)
+            frames.append(img)
+            if depth:
+                depths.append(self._depth_t.clone())
+            if self._pre is not None:
+                xs.append(self._pre(img))
+            t("sensor+preprocess")
+            cols.append({**scene, **{k: v.double() for k, v in sens.items()}})
+        n = self.B * self.F
+        state = (self.k * self.B + torch.arange(self.B, device=self.tdev)).repeat(self.F)
+        base = {**geo, **{k: loads[k] for k in ("alpha", "beta_deg", "mu")}}
+        params = {k: v.repeat(self.F) for k, v in base.items()}
+        params.update({k: torch.cat([c[k] for c in cols]) for k in cols[0]})
+        params["frame"] = torch.arange(self.F, device=self.tdev).repeat_interleave(self.B).double()
+        out = {
+            "frames": torch.cat(frames) if self.F > 1 else frames[0],
+            "labels": labels.repeat(self.F, 1),
+            "state": state,
+            "params": params,
+            "n": n,
+        }
+        if depth:
+            out["depth"] = torch.cat(depths)
+        if xs:
+            out["x"] = torch.cat(xs) if self.F > 1 else xs[0]
+        self.k += 1
+        return out
+
+    def _tick(self, stage: str) -> None:
+        if self.timer is None:
+            return
+        if self.device.is_cuda:
+            torch.cuda.synchronize(self.tdev)
+        now = time.perf_counter()
+        if stage != "_start":
+            self.timer[stage] = self.timer.get(stage, 0.0) + now - self.timer.get("_t", now)
+        self.timer["_t"] = now
+
+    def label_ranges(self) -> dict[str, list[float]]:
+        """Declared label ranges of this stream (normalization): those of the family's longest knife."""
+        from ._simgen import sim_label_ranges
+
+        L = _range_hi(self.profile.family.length_mm)
+        return sim_label_ranges(KnifeParams(length_mm=L), self.profile.phi_max_deg)
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """``np.interp`` on the device (``xp`` ascending, clamped at the ends)."""
+    i = torch.searchsorted(xp, x.clamp(xp[0], xp[-1])).clamp(1, len(xp) - 1)
+    x0, x1, y0, y1 = xp[i - 1], xp[i], fp[i - 1], fp[i]
+    return y0 + (y1 - y0) * (x.clamp(xp[0], xp[-1]) - x0) / (x1 - x0)
+
+
+def _axis_angle(v: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: rotation vectors ``(B, 3)`` → matrices ``(B, 3, 3)``."""
+    th = v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = v / th
+    K = torch.zeros(*v.shape[:-1], 3, 3, dtype=v.dtype, device=v.device)
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K = K - K.mT
+    s, c = torch.sin(th)[..., None], torch.cos(th)[..., None]
+    return torch.eye(3, dtype=v.dtype, device=v.device) + s * K + (1 - c) * (K @ K)
+
+
+def _mj_cam_quat_t(R: torch.Tensor) -> torch.Tensor:
+    """MuJoCo camera quaternions ``[w x y z]`` of OpenCV rotations ``R_mount_cam`` ``(B, 3, 3)``."""
+    M = R @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=R.dtype, device=R.device))
+    return _matrix_to_wxyz(M)
+
+
+def _matrix_to_wxyz(M: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices → unit quaternions ``[w x y z]`` (Shepperd's method, batched, sign w >= 0)."""
+    m00, m11, m22 = M[..., 0, 0], M[..., 1, 1], M[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = torch.stack([tr, m00, m11, m22], -1)
+    i = cand.argmax(-1)
+    q = torch.zeros(*M.shape[:-2], 4, dtype=M.dtype, device=M.device)
+    # w-major
+    s0 = torch.sqrt((1 + tr).clamp_min(1e-12)) * 2
+    q0 = torch.stack(
+        [
+            0.25 * s0,
+            (M[..., 2, 1] - M[..., 1, 2]) / s0,
+            (M[..., 0, 2] - M[..., 2, 0]) / s0,
+            (M[..., 1, 0] - M[..., 0, 1]) / s0,
+        ],
+        -1,
+    )
+    s1 = torch.sqrt((1 + m00 - m11 - m22).clamp_min(1e-12)) * 2
+    q1 = torch.stack(
+        [
+            (M[..., 2, 1] - M[..., 1, 2]) / s1,
+            0.25 * s1,
+            (M[..., 0, 1] + M[..., 1, 0]) / s1,
+            (M[..., 0, 2] + M[..., 2, 0]) / s1,
+        ],
+        -1,
+    )
+    s2 = torch.sqrt((1 + m11 - m00 - m22).clamp_min(1e-12)) * 2
+    q2 = torch.stack(
+        [
+            (M[..., 0, 2] - M[..., 2, 0]) / s2,
+            (M[..., 0, 1] + M[..., 1, 0]) / s2,
+            0.25 * s2,
+            (M[..., 1, 2] + M[..., 2, 1]) / s2,
+        ],
+        -1,
+    )
+    s3 = torch.sqrt((1 + m22 - m00 - m11).clamp_min(1e-12)) * 2
+    q3 = torch.stack(
+        [
+            (M[..., 1, 0] - M[..., 0, 1]) / s3,
+            (M[..., 0, 2] + M[..., 2, 0]) / s3,
+            (M[..., 1, 2] + M[..., 2, 1]) / s3,
+            0.25 * s3,
+        ],
+        -1,
+    )
+    q = torch.where((i == 2)[..., None], q2, q3)
+    q = torch.where((i == 1)[..., None], q1, q)
+    q = torch.where((i == 0)[..., None], q0, q)
+    q = q * torch.where(q[..., :1] < 0, -1.0, 1.0)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def _motion_blur(x: torch.Tensor, length: torch.Tensor, angle: torch.Tensor, taps: int = 7) -> torch.Tensor:
+    """Box motion blur of ``(B, C, H, W)`` over ``length`` px ``(B,)`` along ``angle`` (bilinear taps, border clamp)."""
+    B, _, H, W = x.shape
+    ys, xs = torch.meshgrid(
+        torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device), indexing="ij"
+    )
+    base = torch.stack([xs, ys], -1)[None].expand(B, H, W, 2)
+    dx = (length * torch.cos(angle) * 2 / max(W - 1, 1)).float()
+    dy = (length * torch.sin(angle) * 2 / max(H - 1, 1)).float()
+    acc = torch.zeros_like(x)
+    for s in torch.linspace(-0.5, 0.5, taps).tolist():
+        grid = base + torch.stack([dx * s, dy * s], -1).view(B, 1, 1, 2)
+        acc = acc + torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return acc / taps

@@ -13,6 +13,7 @@ from ._labels import *  # noqa: F403
 from ._model import *  # noqa: F403
 from ._preprocess import *  # noqa: F403
 from ._preprocess_device import *  # noqa: F403
+from ._recipe import *  # noqa: F403
 from ._runtime import *  # noqa: F403
 from ._sim import *  # noqa: F403
 from ._simgen import *  # noqa: F403

@@ -42,9 +42,11 @@ __all__ = [
     "ModelConfig",
     "build_model",
     "checkpoint_model_config",
+    "compact_checkpoint",
     "imagenet_weights_path",
     "load_checkpoint",
     "load_weights",
+    "pretrained_checkpoint",
     "save_checkpoint",
     "trainable_blocks",
 ]
@@ -347,6 +349,7 @@ def save_checkpoint(
     metrics: Mapping[str, Any] | None = None,
     knife: Mapping[str, Any] | None = None,
     camera: Mapping[str, Any] | None = None,
+    train_source: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a knife checkpoint atomically (tmp file + ``os.replace``); tensors are stored contiguous on the CPU."""
     as_dict = lambda c: c.to_dict() if isinstance(c, Config) else dict(c or {})  # noqa: E731
@@ -364,6 +367,7 @@ def save_checkpoint(
         "metrics": _plain_json(dict(metrics or {})),
         "knife": _plain_json(dict(knife or {})),
         "camera": _plain_json(dict(camera or {})),
+        "train_source": _plain_json(dict(train_source or {})),
     }
     buf = io.BytesIO()
     torch.save(ckpt, buf)
@@ -394,7 +398,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     """
     ckpt = _read_checkpoint(path, map_location)
     model = KnifeNet(ModelConfig.from_dict(ckpt["model"], where=str(path)))
-    model.load_state_dict(ckpt["model_state"], strict=True)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model_state"].items()}
+    model.load_state_dict(state, strict=True)
     model.label_ranges = LabelScaler(ckpt["label_ranges"]).to_dict()
     model.preprocess = dict(ckpt.get("preprocess") or {})
     model.to(map_location).eval()
@@ -420,3 +425,38 @@ def _read_checkpoint(path: str | os.PathLike, map_location: str | torch.device) 
             f"checkpoint {str(path)!r}: version {ckpt.get('version')!r}, this code reads version {CHECKPOINT_VERSION}"
         )
     return ckpt
+
+
+PRETRAINED_FILE = "knife_estimator.pt"
+
+
+def pretrained_checkpoint() -> Path:
+    """Path of the checkpoint shipped inside the package (``knife_net/data/knife_estimator.pt``).
+
+    Its ``recipe`` entry holds the command that produced it, its ``metrics`` the evaluation, ``dataset_hash`` the
+    training stream's hash and ``eval_sets`` the hashes of the sets it was evaluated on.
+
+    Raises:
+        FileNotFoundError: this installation ships no checkpoint.
+    """
+    p = Path(__file__).with_name("data") / PRETRAINED_FILE
+    if not p.is_file():
+        raise FileNotFoundError(f"no shipped knife checkpoint at {str(p)!r}: train one with `cfw knife train --stream`")
+    return p
+
+
+def compact_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, extra: Mapping[str, Any] | None = None) -> Path:
+    """Copy a checkpoint with its floating-point weights stored as float16 (half the size; loaded as float32).
+
+    BatchNorm statistics stay float32. ``extra`` entries (e.g. ``recipe``, ``eval_sets``) are added.
+    """
+    ckpt = _read_checkpoint(src, "cpu")
+    state = {}
+    for k, v in ckpt["model_state"].items():
+        keep = not v.is_floating_point() or k.endswith(("running_mean", "running_var"))
+        state[k] = v if keep else v.half()
+    ckpt["model_state"] = state
+    ckpt.update(_plain_json(dict(extra or {})))
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    return atomic_write_bytes(dst, buf.getvalue())

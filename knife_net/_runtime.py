@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import importlib.util
 import io
 import json
@@ -213,6 +214,7 @@ class KnifeEstimator:
             raise ValueError(f"device_preprocess=True needs backend='torch', got backend={backend!r}")
         self.device_preprocess = bool(device_preprocess)
         self._device_pre: dict[tuple[int, int], DevicePreprocess] = {}
+        self._frame_pre: dict[tuple[int, int], PreprocessParams] = {}
         self.preprocess = preprocess
         scaler = LabelScaler(label_ranges)  # validates: ValueError naming a bad range
         self.label_ranges = scaler.to_dict()
@@ -246,7 +248,57 @@ class KnifeEstimator:
         self._graphs: dict[tuple[int, ...], _GraphEntry] = {}  # (b,) or (b, H, W) → graph
         self._pool = None
 
+    # ------------------------------------------------------------------ frames of any size
+    def preprocess_for(self, height: int, width: int) -> PreprocessParams:
+        """The preprocessing of a ``height × width`` frame of the camera the model was trained for.
+
+        The checkpoint's ROI is a region of the camera's image; it is kept as fractions of the camera's *reference*
+        frame (``camera.ref_width × ref_height``, e.g. the 640 × 480 D435 frame), whose ``camera.crop`` the training
+        renders showed. A frame with the reference aspect ratio (at any resolution) is taken as the full frame and
+        cropped to that region; a frame with the aspect ratio of the training renders is taken as the crop itself.
+        Without camera metadata (an old checkpoint) every frame is treated as the training render.
+
+        Raises:
+            ValueError: the frame has neither aspect ratio.
+        """
+        key = (int(height), int(width))
+        pre = self._frame_pre.get(key)
+        if pre is not None:
+            return pre
+        cam = self.meta.get("camera") or {}
+        cam = cam.get("params", cam) if isinstance(cam, dict) else {}
+        pre = self.preprocess
+        if cam.get("crop") is not None and cam.get("width") and cam.get("ref_width"):
+            cx0, cy0, cx1, cy1 = (float(v) for v in cam["crop"])
+            rw, rh = float(cam["ref_width"]), float(cam["ref_height"])
+            trained = float(cam["width"]) / float(cam["height"])
+            full = rw / rh
+            aspect = width / height
+            near = lambda a, b: abs(a / b - 1.0) < 0.01  # noqa: E731
+            x0, y0, x1, y1 = (float(v) for v in pre.roi)
+            if near(aspect, trained):
+                pass
+            elif near(aspect, full):
+                sx, sy = cx1 - cx0, cy1 - cy0
+                roi = (cx0 + x0 * sx, cy0 + y0 * sy, cx0 + x1 * sx, cy0 + y1 * sy)
+                pre = dataclasses.replace(pre, roi=tuple(round(v, 9) for v in roi))
+            else:
+                raise ValueError(
+                    f"frame {width}x{height}: expected the aspect ratio of the camera's full frame "
+                    f"({int(rw)}x{int(rh)}: {full:.4f}) or of the training renders ({cam['width']}x{cam['height']}: "
+                    f"{trained:.4f}), got {aspect:.4f}"
+                )
+        self._frame_pre[key] = pre
+        return pre
+
     # ------------------------------------------------------------------ construction
+    @classmethod
+    def pretrained(cls, device: str | Device = "auto", **kwargs: Any) -> KnifeEstimator:
+        """The estimator shipped with the package (:func:`knife_net.pretrained_checkpoint`), on ``device``."""
+        from ._model import pretrained_checkpoint
+
+        return cls.from_checkpoint(pretrained_checkpoint(), device=device, **kwargs)
+
     @classmethod
     def from_checkpoint(
         cls,
@@ -323,6 +375,7 @@ class KnifeEstimator:
             chunk, b = batch[i0:i1], i1 - i0
             if self.device_preprocess:
                 frame = chunk[0].shape[:2]
+                self.preprocess_for(*frame)  # reject a frame of an unknown aspect ratio before staging
                 host = self._stage("frames", b, (*frame, 3), torch.uint8)
                 hn = host.numpy()
                 for j, img in enumerate(chunk):
@@ -333,7 +386,7 @@ class KnifeEstimator:
                 hn = host.numpy()
                 with _opencv_single_thread():
                     for j, img in enumerate(chunk):
-                        preprocess_image(img, self.preprocess, hn[j])
+                        preprocess_image(img, self.preprocess_for(*img.shape[:2]), hn[j])
             out[i0:i1] = self._run_host(host, frame)
         return out[0] if single else out
 
@@ -402,7 +455,8 @@ class KnifeEstimator:
         if frame is not None:
             pre = self._device_pre.get(frame)
             if pre is None:
-                pre = self._device_pre[frame] = DevicePreprocess(self.preprocess, *frame).to(self.device.torch)
+                pre = DevicePreprocess(self.preprocess_for(*frame), *frame).to(self.device.torch)
+                self._device_pre[frame] = pre
             x = pre(x)
         return self._fn(x)
 

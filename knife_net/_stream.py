@@ -573,6 +573,18 @@ class KnifeStream:
         self.T_mount_cam = torch.as_tensor(self.camera.T_mount_cam(), dtype=torch.float64, device=self.tdev)
         self.geometry: dict[str, torch.Tensor] = {}
         self.timer: dict[str, float] | None = None
+        wp.synchronize_device(self.device.warp)
+
+    def _warp(self) -> Any:
+        """Scope for Warp/MuJoCo Warp launches: this device and, on CUDA, torch's current stream.
+
+        The model fields are written by torch ops and read by Warp kernels (and the other way round for the
+        frames), so both must run on one stream, in order.
+        """
+        wp = self._wp
+        if not self.device.is_cuda:
+            return wp.ScopedDevice(self.device.warp)
+        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.tdev)))
 
     # ------------------------------------------------------------------------------------------- set-up
     def _index_model(self) -> None:
@@ -718,20 +730,24 @@ class KnifeStream:
         xf[:, self.tip_body, 4] = (-loads["moment_nm"]).to(xf.dtype)
         self._qpos.zero_()
         self._qvel.zero_()
-        wp, mjw = self._wp, self._mjw
-        with wp.ScopedDevice(self.device.warp):
-            if self.device.is_cuda:
-                if self._graph is None:
-                    self._physics()  # load every module first
-                    with wp.ScopedCapture() as cap:
-                        self._physics()
-                    self._graph = cap.graph
-                    self._qpos.zero_()
-                    self._qvel.zero_()
+        wp = self._wp
+        if self.device.is_cuda and self._graph is None:
+            with self._warp():
+                self._physics()  # load every module first (its result is overwritten below)
+            # capture on a side stream (not on torch's legacy default stream), then replay on the current one
+            side = torch.cuda.Stream(self.tdev)
+            side.wait_stream(torch.cuda.current_stream(self.tdev))
+            with wp.ScopedStream(wp.stream_from_torch(side)), wp.ScopedCapture() as cap:
+                self._physics()
+            torch.cuda.current_stream(self.tdev).wait_stream(side)
+            self._graph = cap.graph
+            self._qpos.zero_()
+            self._qvel.zero_()
+        with self._warp():
+            if self._graph is not None:
                 wp.capture_launch(self._graph)
             else:
                 self._physics()
-        del mjw
 
     def _physics(self) -> None:
         mjw = self._mjw
@@ -838,7 +854,7 @@ class KnifeStream:
         pos = self.T_mount_cam[:3, 3] + dp
         f["cam_pos"][:, 0] = pos.to(f["cam_pos"].dtype)
         f["cam_quat"][:, 0] = _mj_cam_quat_t(R).to(f["cam_quat"].dtype)
-        with self._wp.ScopedDevice(self.device.warp):
+        with self._warp():
             self._mjw.camlight(self.m, self.d)
         return {
             "blade_grey": grey,
@@ -859,7 +875,7 @@ class KnifeStream:
     # ------------------------------------------------------------------------------------------- render + sensor
     def _render(self) -> None:
         wp, mjw = self._wp, self._mjw
-        with wp.ScopedDevice(self.device.warp):
+        with self._warp():
             mjw.refit_bvh(self.m, self.d, self.rc)
             mjw.render(self.m, self.d, self.rc)
             wp.launch(

@@ -102,6 +102,10 @@ class TrainConfig(Config):
         recalibrate_bn: before each evaluation, re-estimate the running statistics of the *trainable* BatchNorm
             layers as the exact average over this many training batches (0 = off; frozen BatchNorm is never
             touched). Helps short runs, where momentum-averaged statistics lag the weights.
+        time_budget_s: wall-clock budget of the training loop in seconds (0 = off). After the first epoch the
+            number of epochs is set from its duration so that the run ends within the budget (at most ``epochs``,
+            at least 2), and the learning-rate schedule is stretched to the new length: the same recipe then fits
+            its time on a slower or a faster card.
         steps_per_epoch: optimizer steps per epoch (0 = one pass over the training set; with a streamed source,
             which never repeats, the epoch length must be given).
         cache_frozen_gb: with a frozen prefix (``model.trainable`` other than ``all``) and no on-device
@@ -137,6 +141,7 @@ class TrainConfig(Config):
     eval_batch_size: int = 0
     recalibrate_bn: int = 0
     steps_per_epoch: int = 0
+    time_budget_s: float = 0.0
     cache_frozen_gb: float = 4.0
 
     @property
@@ -178,7 +183,7 @@ class TrainConfig(Config):
             self.aug_blur_px,
             "a finite sigma in [0, 8] input px (0 = off)",
         )
-        for name in (*nonneg, "cache_frozen_gb"):
+        for name in (*nonneg, "cache_frozen_gb", "time_budget_s"):
             v = getattr(self, name)
             check(math.isfinite(v) and v >= 0, name, v, "a finite number >= 0")
         check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", self.min_lr_ratio, "a number in [0, 1]")
@@ -631,15 +636,23 @@ def train(
         scaler = LabelScaler(train_ds.label_ranges)
         x_tr = torch.from_numpy(train_ds.load_uint8(cfg.num_workers, progress)).to(dev)
         y_tr = torch.from_numpy(scaler.normalize(train_ds.labels).astype(np.float32)).to(dev)
-        source_meta = {"dataset_hash": dataset_hash(train_ds.root), "knife": train_ds.meta.get("knife"),
-                       "camera": train_ds.meta.get("camera")}  # fmt: skip
+        source_meta = {
+            "dataset_hash": dataset_hash(train_ds.root),
+            "knife": train_ds.meta.get("knife"),
+            "camera": train_ds.meta.get("camera"),
+            "train_source": train_ds.meta.get("generator"),
+        }
     else:
         if str(stream.device.torch) != str(dev):
             raise ValueError(f"the stream runs on {stream.device.torch}, training on {dev}: use one device")
         pp = stream.preprocess
         scaler = LabelScaler(stream.label_ranges())
-        source_meta = {"dataset_hash": _stream_hash(stream), "knife": stream.profile.family.to_dict(),
-                       "camera": stream.camera.to_dict()}  # fmt: skip
+        source_meta = {
+            "dataset_hash": _stream_hash(stream),
+            "knife": stream.profile.family.to_dict(),
+            "camera": stream.camera.to_dict(),
+            "train_source": {"kind": "stream", "seed": stream.seed, "batch": stream.B},
+        }
     x_va = y_va = None
     if val_ds is not None and len(val_ds) > 0:
         if val_ds.preprocess != pp:
@@ -682,10 +695,11 @@ def train(
         source = _StreamBatches(stream, scaler, bs, gen)
         stream_it = iter(source)
         n = steps_per_epoch * bs * cfg.epochs
-    total = steps_per_epoch * cfg.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, _lr_lambda(total, round(cfg.warmup_epochs * steps_per_epoch), cfg.min_lr_ratio)
-    )
+    epochs = cfg.epochs
+    total = steps_per_epoch * epochs
+    lr_total = [total]  # the schedule reads its length here, so a time budget can stretch it after epoch 1
+    warm = round(cfg.warmup_epochs * steps_per_epoch)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _lr_lambda(lr_total[0], warm, cfg.min_lr_ratio)(step))
 
     def file_batches():
         while True:
@@ -706,7 +720,9 @@ def train(
     # one bar over all steps (a CPU epoch can take most of an hour); the loss shown syncs every 50 steps
     bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
     t_log = time.perf_counter()
-    for epoch in range(1, cfg.epochs + 1):
+    epoch = 0
+    while epoch < epochs:
+        epoch += 1
         model.train()
         te = time.perf_counter()
         loss_sum = torch.zeros((), device=dev)
@@ -739,8 +755,15 @@ def train(
         if cuda:
             torch.cuda.synchronize(dev)
         t_train += time.perf_counter() - te
+        if epoch == 1 and cfg.time_budget_s > 0:
+            per_epoch = time.perf_counter() - t0  # includes the first validation's share below only roughly
+            fit = int((cfg.time_budget_s - per_epoch) // (1.05 * per_epoch)) + 1
+            epochs = max(2, min(cfg.epochs, fit))
+            lr_total[0] = steps_per_epoch * epochs
+            bar.total = lr_total[0]
+            log.info("time budget %.0f s: epoch 1 took %.1f s -> %d epochs", cfg.time_budget_s, per_epoch, epochs)
         row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "lr": sched.get_last_lr()[0]}
-        if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+        if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == epochs):
             if x_tr is not None:
                 recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
             yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl, start)
@@ -759,15 +782,15 @@ def train(
         row["seconds"] = time.perf_counter() - t0
         history.append(row)
         log.info("epoch %d: %s", epoch, {k: v for k, v in row.items() if k != "val"})
-        if epoch < cfg.epochs:  # an interrupted run keeps its latest epoch (the final last.pt follows below)
+        if epoch < epochs:  # an interrupted run keeps its latest epoch (the final last.pt follows below)
             save_checkpoint(out / "last.pt", model, epoch=epoch, metrics=last_val or {}, **ckpt_meta)
     bar.close()
     if x_va is None and x_tr is not None:
         recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
-    save_checkpoint(out / "last.pt", model, epoch=cfg.epochs, metrics=last_val or {}, **ckpt_meta)
+    save_checkpoint(out / "last.pt", model, epoch=epochs, metrics=last_val or {}, **ckpt_meta)
     if best is None:  # no validation set: the last epoch is the best
-        best_epoch = cfg.epochs
-        save_checkpoint(out / "best.pt", model, epoch=cfg.epochs, metrics={}, **ckpt_meta)
+        best_epoch = epochs
+        save_checkpoint(out / "best.pt", model, epoch=epochs, metrics={}, **ckpt_meta)
     seconds = time.perf_counter() - t0
     result = {
         "best_epoch": best_epoch,
@@ -776,10 +799,11 @@ def train(
         "history": history,
         "best_checkpoint": str(out / "best.pt"),
         "last_checkpoint": str(out / "last.pt"),
-        "train_samples": n,
+        "train_samples": n if stream is None else steps_per_epoch * bs * epochs,
+        "epochs": epochs,
         "val_samples": 0 if x_va is None else len(x_va),
         "seconds": seconds,
-        "train_images_per_s": steps_per_epoch * bs * cfg.epochs / max(t_train, 1e-9),
+        "train_images_per_s": steps_per_epoch * bs * epochs / max(t_train, 1e-9),
         "stream_generation_s": source.block_s if source is not None else 0.0,
         "cached_frozen_blocks": start,
         "cache_seconds": cache_s,

@@ -1,4 +1,4 @@
-"""``cfw knife make-dataset | pretrain | train | eval | report | bench`` on tiny CPU configs: files and numbers."""
+"""``cfw knife make-dataset | pretrain | train | eval`` on tiny CPU configs: files and numbers."""
 
 from __future__ import annotations
 
@@ -30,11 +30,11 @@ def _run(*argv: str) -> dict:
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("knife_cli")
     r = {"root": root}
-    r["ds"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "ds"), "--set", "workers=1")
-    r["src"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "src"), "--set", "source_knives=2",
-                    "--set", "fractions=[0.5,0.5,0.0]", "--set", "workers=1")  # fmt: skip
-    r["ood"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "ood"), "--set", "profile=ood",
-                    "--set", "split=ood", "--set", "workers=1")  # fmt: skip
+    r["ds"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "ds"), "--set", "seed=1")
+    r["src"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "src"), "--set", "profile=train",
+                    "--set", "fractions=[0.5,0.5,0.0]", "--set", "seed=2")  # fmt: skip
+    r["ood"] = _run("knife", "make-dataset", "--quick", "--out", str(root / "ood"), "--set", "profile=ood_camera",
+                    "--set", "split=ood", "--set", "seed=3")  # fmt: skip
     r["pre"] = _run("knife", "pretrain", "--quick", "--data", str(root / "src"), "--out", str(root / "pre"),
                     "--set", "blur_sigma_px=0.5", "--set", "lcn_sigma_px=4")  # fmt: skip
     r["tr"] = _run("knife", "train", "--quick", "--data", str(root / "ds"), "--pretrained",
@@ -57,13 +57,12 @@ def test_make_dataset_writes_a_loadable_dataset_with_state_splits(runs):
     assert (root / "ds" / "rgb").is_dir() and (root / "ds" / "config.yaml").is_file()
 
 
-def test_source_set_scales_labels_to_the_nominal_knife(runs):
+def test_family_set_holds_many_knives(runs):
     ds = knife_net.load_dataset(runs["root"] / "src")
-    p = ds.params
-    L = np.asarray(p["knife_length_mm"], float)
-    assert len(set(L.tolist())) == 2, "two sampled knives"
-    np.testing.assert_allclose(np.asarray(ds.labels)[:, 0], np.asarray(p["dx_true_mm"], float) * 100.0 / L,
-                               rtol=1e-4, atol=1e-4)  # fmt: skip
+    L = np.asarray(ds.params["length_mm"], float)
+    lo, hi = knife_net.stream_profile("train").family.length_mm
+    assert len(set(L.tolist())) == 8 and lo <= L.min() and L.max() <= hi, "one knife per state, inside the family"
+    assert ds.meta["generator"]["profile"] == "train" and ds.meta["generator"]["seed"] == 2
 
 
 def test_pretrain_and_transfer_write_loadable_checkpoints(runs):
@@ -83,12 +82,14 @@ def test_pretrain_and_transfer_write_loadable_checkpoints(runs):
     assert ds_pre.get("blur_sigma_px", 0.0) == 0.0 and ds_pre.get("lcn_sigma_px", 0.0) == 0.0
 
 
-def test_eval_keys_match_a_numpy_reference_and_report_writes_results(runs, tmp_path):
+def test_eval_keys_match_a_numpy_reference(runs, tmp_path, capsys):
     root = runs["root"]
     m = _run("knife", "eval", "--checkpoint", str(root / "tr" / "best.pt"), "--data", str(root / "ds"),
-             "--ood", str(root / "ood"), "--out", str(tmp_path / "ev"))  # fmt: skip
+             "--ood", str(root / "ood"), str(root / "src"), "--out", str(tmp_path / "ev"))  # fmt: skip
     for k in KEYS:
-        assert k in m and k in m["ood"], k
+        assert k in m and k in m["ood_camera"] and k in m["train"], k
+    assert m["ood_ratio"]["ood_camera"]["mae_dz_mm"] == pytest.approx(m["ood_camera"]["mae_dz_mm"] / m["mae_dz_mm"])
+    assert "| ood_camera |" in capsys.readouterr().out
     model, _ = knife_net.load_checkpoint(root / "tr" / "best.pt")
     ds = knife_net.load_dataset(root / "ds", split="test", preprocess=model.preprocess)
     pred = knife_net.predict(model, ds, "cpu")
@@ -100,14 +101,7 @@ def test_eval_keys_match_a_numpy_reference_and_report_writes_results(runs, tmp_p
     assert [r["id"] for r in rows] == list(ds.ids)
     got = np.array([[float(r[f"pred_{k}"]) for k in ("dx_mm", "dz_mm", "dphi_deg")] for r in rows])
     np.testing.assert_allclose(got, pred, rtol=1e-5, atol=1e-5)  # 6 significant digits in the file
-    assert (tmp_path / "ev" / "predictions_ood.csv").is_file()
-    md = tmp_path / "RESULTS.md"
-    md.write_text("# Results\n\n## Other\n\ntext\n")
-    _run("knife", "report", "--set", f"eval={tmp_path / 'ev' / 'metrics.json'}", "--set", f"results_md={md}",
-         "--out", str(tmp_path / "rep"))  # fmt: skip
-    text = md.read_text()
-    assert "## Knife shape estimator (issue 5)" in text and "## Other\n\ntext" in text
-    assert f"| {m['mae_dx_mm']:.3f} |" in text
+    assert (tmp_path / "ev" / "predictions_ood_camera.csv").is_file()
 
 
 def test_study_runs_both_arms(runs, tmp_path):
@@ -124,13 +118,27 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert "data" in capsys.readouterr().err
 
 
-def test_make_dataset_json_stdout_stays_clean_with_worker_processes(tmp_path):
-    """Spawned simulator workers must not print Warp's init banner into ``--json`` stdout."""
+def test_make_dataset_json_stdout_stays_clean(tmp_path):
+    """Warp's init banner must not reach ``--json`` stdout."""
     import subprocess
     import sys
 
-    cfw = Path(sys.executable).with_name("cfw")
-    r = subprocess.run([str(cfw), "knife", "make-dataset", "--quick", "--json", "--device", "cpu", "--set", "workers=2",
-                        "--out", str(tmp_path / "ds")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run([sys.executable, "-m", "train.cli", "knife", "make-dataset", "--quick", "--json", "--device",
+                        "cpu", "--out", str(tmp_path / "ds")], capture_output=True, text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["images"] == 16
+
+
+def test_stream_recipe_quick_writes_sets_checkpoint_and_table(tmp_path):
+    m = _run("knife", "train", "--stream", "--quick", "--out", str(tmp_path / "r"))
+    assert set(m["ood_ratio"]) == {f"ood_{f}" for f in knife_net.OOD_FAMILIES}
+    seeds = [knife_net.read_meta(tmp_path / "r" / "data" / n)["generator"]["seed"] for n in
+             ["val", "test", *m["ood_ratio"]]]  # fmt: skip
+    assert len(set(seeds + [0])) == len(seeds) + 1, "every set and the training stream have their own seed"
+    ck = torch.load(tmp_path / "r" / "knife_estimator.pt", weights_only=True)
+    assert ck["recipe"]["command"].startswith("cfw") and ck["model_state"]["features.0.0.weight"].dtype == torch.half
+    assert m["checkpoint_mb"] < 5.0
+    est = knife_net.KnifeEstimator.from_checkpoint(tmp_path / "r" / "knife_estimator.pt", device="cpu")
+    ds = knife_net.load_dataset(tmp_path / "r" / "data" / "test")
+    full, _ = knife_net.load_checkpoint(tmp_path / "r" / "train" / "best.pt")
+    np.testing.assert_allclose(est(ds.read_rgb(0)), knife_net.predict(full, ds.subset([0]), "cpu")[0], atol=0.05)

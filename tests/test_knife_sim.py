@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import knife_net
 from knife_net import CameraParams, KnifeParams, KnifeSim, elastica_tip, linear_tip, sim_dataset_meta
 from knife_net._augment import augment_images, augment_profile
 from knife_net._sim import (
@@ -71,9 +72,7 @@ def sim6(request):
 
 def test_default_dataset_loads_cover_the_issue_ranges():
     """`cfw knife make-dataset`'s default loads reach Δx 20 mm, Δz 30 mm, Δφ 45° (issue 5), by the elastica."""
-    from train._cmd_knife import MakeDatasetConfig
-
-    phi_max = MakeDatasetConfig().phi_max_deg
+    phi_max = knife_net.stream_profile("train").phi_max_deg
     loads = sample_loads(KNIFE, 4000, np.random.default_rng(0), phi_max_deg=phi_max)
     pushed = np.flatnonzero((loads["beta_deg"] > -5) & (loads["beta_deg"] < 15))
     top = pushed[np.argsort(-loads["alpha"][pushed])[:6]]
@@ -195,9 +194,7 @@ def test_roi_and_source_knives():
     assert meta["preprocess"]["roi"] == roi45 != list(recommended_roi(full, KNIFE))
     # the default crop holds the blade envelope of `cfw knife make-dataset`'s loads with room for the camera jitter
     # (+-1.5 mm, +-0.75 deg: ~14 ref px)
-    from train._cmd_knife import MakeDatasetConfig
-
-    lo, hi = _envelope_fractions(CameraParams(), KNIFE, MakeDatasetConfig().phi_max_deg)
+    lo, hi = _envelope_fractions(CameraParams(), KNIFE, knife_net.stream_profile("train").phi_max_deg)
     assert np.all(lo * [544, 357] >= 20) and np.all((1 - hi) * [544, 357] >= 20), (lo, hi)
     knives = sample_source_knives(5, np.random.default_rng(0))
     assert len({k.length_mm for k, _ in knives}) == 5

@@ -35,7 +35,7 @@ class DemoConfig(Config):
         target_force: Desired contact force of the compliance step (N).
         safety: Run the quick safety step (Table 5.2 at two speeds, own rerun recording).
         tuning: Run the quick impedance-tuning step (small ``cfw tune impedance`` sweep, stability-map PNG).
-        knife: Run the quick knife step (tiny simulated dataset, short training, evaluation, predicted-vs-true PNG).
+        knife: Run the knife step (the shipped estimator on freshly rendered frames, predicted-vs-true PNG).
     """
 
     batch: int = 4096
@@ -152,7 +152,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
     if cfg.knife:
         import knife_net
 
-        log.info("knife step: tiny simulated knife dataset, a short training run, evaluation")
+        log.info("knife step: the shipped estimator on freshly rendered frames of the target knife")
         knife = knife_net.demo_step(ctx.device, ctx.out)
 
     return {

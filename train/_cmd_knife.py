@@ -1,24 +1,20 @@
-"""``cfw knife make-dataset | pretrain | train | eval | bench | report`` — the knife shape estimator (issue 5).
+"""``cfw knife make-dataset | pretrain | train | eval | bench`` — the knife shape estimator.
 
-- ``make-dataset``: MuJoCo Warp knife simulator → RGB + depth + labels in the documented format (docs/DATASET.md);
-  the target knife, an out-of-distribution set (``--set profile=ood``) or a broad pretraining source set
-  (``--set source_knives=N``: N sampled knife geometries/stiffnesses/dot patterns).
-- ``pretrain``: every layer on a source set. ``train``: the thesis's frozen recipe (last five layers) from a
-  pretrained checkpoint (``--pretrained``), or from scratch; ``--samples 100 300 1000 3000`` runs the
-  MAE-vs-target-samples study (transfer vs scratch) with a table and PNG.
-- ``eval``: the issue's metric keys on a split (and optionally on an OOD set), predicted-vs-true PNGs, per-frame
-  ``predictions.csv`` (joinable with the dataset's labels.csv and its generation parameters by id).
+- ``make-dataset``: a seeded set of a stream profile (target knife, knife family, one per OOD factor family) in the
+  documented format (docs/DATASET.md), rendered by ``knife_net.KnifeStream``.
+- ``train --stream``: the one-command recipe (``knife_net.run_stream_recipe``): seeded val/test/OOD sets, training
+  from scratch on fresh device-rendered frames, evaluation per OOD family, the compact ``knife_estimator.pt``.
+- ``pretrain`` / ``train --data``: the file path (every layer, or the thesis's frozen last five layers from a
+  pretrained checkpoint); ``--samples 100 300 1000 3000`` runs the transfer-vs-scratch study.
+- ``eval``: the metric keys on a split and per OOD set, predicted-vs-true PNGs, ``predictions.csv``, the MAE table.
 - ``bench``: runtime (CPU batch 1 with preprocessing; CUDA batch 1 and batched) and simulator throughput.
-- ``report``: renders the results tables from those runs' ``metrics.json`` into ``docs/RESULTS.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +22,9 @@ import numpy as np
 
 from cfw_learn import Config, atomic_write_json, atomic_write_text, check
 
-from ._command import RunContext, command, upsert_results_md
+from ._command import RunContext, command
 
 log = logging.getLogger(__name__)
-
-SECTION = "## Knife shape estimator (issue 5)"
-NOMINAL_LENGTH_MM = 100.0
 
 
 def _knife():
@@ -45,39 +38,31 @@ def _knife():
 
 @dataclasses.dataclass
 class MakeDatasetConfig(Config):
-    """Simulated knife dataset.
+    """A simulated knife dataset from a stream profile (``knife_net.stream_profile``).
 
     Attributes:
-        knife: the target knife (ignored for the geometry when ``source_knives > 0``).
-        camera: the mount camera.
-        source_knives: 0 = the target knife; N > 0 = a pretraining source set of N sampled knives. Source labels
-            are scaled to the nominal 100 mm knife (``d·100/L``; angles unchanged) because every source camera is
-            scaled with its knife, so equal images mean equal scaled labels; true values are extra columns.
-        n_states: deformation states (per knife for a source set).
-        frames_per_state: renders per state (fresh appearance, camera jitter, image noise each).
-        profile: ``train`` (training randomization) or ``ood`` (unseen lighting, blur, 20 % of dots occluded).
+        profile: ``target`` (the target knife, training scene), ``train`` (the knife family), ``ood_camera``,
+            ``ood_geometry``, ``ood_background``, ``ood_photometric`` (ranges the training never sees) or ``none``.
+        knife: the target knife of single-knife profiles.
+        camera: the mount camera (default: the cropped 128 × 84 view of the 640 × 480 D435 frame).
+        n_states: deformation states.
+        frames_per_state: renders per state (scene, camera mount error and sensor redrawn).
         split: ``auto`` (by state, ``fractions`` train/val/test) or one split name for every frame.
         fractions: train/val/test fractions of the states for ``split=auto``.
-        phi_max_deg: largest tip angle the sampled loads aim at (``knife_net.PHI_MAX_DEG``, 52°: the 100 mm blade
-            then covers the issue's Δx 0–20 mm).
-        seed: simulator, loads, appearance, splits.
-        batch_worlds: worlds per simulator batch (0 = 64 on the CPU, 4096 on CUDA).
-        workers: simulator processes on the CPU (0 = 2 on the CPU, 1 on CUDA).
-        quick: tiny smoke profile.
+        seed: the stream's seed — use a different one for every set (and for the training stream).
+        batch_worlds: worlds per simulator batch (0 = 4096 on CUDA, 32 on the CPU).
+        quick: tiny smoke profile (8 states × 2 frames).
     """
 
+    profile: str = "target"
     knife: Any = None
     camera: Any = None
-    source_knives: int = 0
     n_states: int = 1000
-    frames_per_state: int = 4
-    profile: str = "train"
+    frames_per_state: int = 2
     split: str = "auto"
     fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    phi_max_deg: float = dataclasses.field(default_factory=lambda: _knife().PHI_MAX_DEG)
     seed: int = 0
     batch_worlds: int = 0
-    workers: int = 0
     quick: bool = False
 
     def __post_init__(self) -> None:
@@ -89,88 +74,32 @@ class MakeDatasetConfig(Config):
 
     def validate(self) -> None:
         super().validate()
+        kn = _knife()
         for k in ("n_states", "frames_per_state"):
             check(isinstance(getattr(self, k), int) and getattr(self, k) >= 1, k, getattr(self, k), "an int >= 1")
-        for k in ("source_knives", "batch_worlds", "workers"):
-            check(isinstance(getattr(self, k), int) and getattr(self, k) >= 0, k, getattr(self, k), "an int >= 0")
-        check(self.profile in ("train", "ood"), "profile", self.profile, "'train' or 'ood'")
+        check(isinstance(self.batch_worlds, int) and self.batch_worlds >= 0, "batch_worlds", self.batch_worlds, ">= 0")
+        check(self.profile in kn.STREAM_PROFILES, "profile", self.profile, f"one of {kn.STREAM_PROFILES}")
         check(self.split in ("auto", "train", "val", "test", "ood"), "split", self.split, "auto|train|val|test|ood")
         f = tuple(float(v) for v in self.fractions)
-        check(
-            len(f) == 3 and min(f) >= 0 and abs(sum(f) - 1) < 1e-9,
-            "fractions",
-            self.fractions,
-            "3 fractions >= 0 summing to 1",
-        )
-        check(0 < self.phi_max_deg <= 80, "phi_max_deg", self.phi_max_deg, "a number in (0, 80]")
+        check(len(f) == 3 and min(f) >= 0 and abs(sum(f) - 1) < 1e-9, "fractions", self.fractions,
+              "3 fractions >= 0 summing to 1")  # fmt: skip
+        check(isinstance(self.seed, int) and self.seed >= 0, "seed", self.seed, "an int >= 0")
 
 
 def _dataset_args(p) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
 
 
-@command("knife make-dataset", "simulated RGB-D knife dataset (target, OOD or pretraining source set)",
+@command("knife make-dataset", "simulated RGB-D knife dataset of a stream profile (target, family, OOD families)",
          MakeDatasetConfig, add_arguments=_dataset_args)  # fmt: skip
 def make_dataset(cfg: MakeDatasetConfig, ctx: RunContext) -> dict:
-    """Generate the dataset into the out folder (``meta.json`` last, so an interrupted run is never loadable)."""
-    from tqdm.auto import tqdm
-
+    """Render the set into the out folder (``meta.json`` last, so an interrupted run is never loadable)."""
     kn = _knife()
-    cuda = ctx.device.is_cuda
     n_states, fps = (8, 2) if cfg.quick else (cfg.n_states, cfg.frames_per_state)
-    bw = cfg.batch_worlds or (4096 if cuda else 64)
-    workers = cfg.workers or (1 if cuda else 2)
-    rng = np.random.default_rng(cfg.seed)
-    if cfg.source_knives:
-        knives = kn.sample_source_knives(2 if cfg.quick else cfg.source_knives, rng, cfg.camera)
-    else:
-        knives = [(cfg.knife, cfg.camera)]
-    nominal = cfg.knife if not cfg.source_knives else dataclasses.replace(cfg.knife, length_mm=NOMINAL_LENGTH_MM)
-    state_ids = np.arange(n_states * len(knives))
-    splits = (
-        kn.assign_splits(state_ids, dict(zip(("train", "val", "test"), cfg.fractions, strict=True)), cfg.seed)
-        if cfg.split == "auto"
-        else {int(s): cfg.split for s in state_ids}
-    )
-    generator = {**cfg.to_dict(), "label_scale": "nominal 100 mm knife" if cfg.source_knives else "mm"}
-    meta = kn.sim_dataset_meta(nominal, cfg.camera, cfg.phi_max_deg, kn.PreprocessParams().input_size, generator)
-    total = n_states * fps * len(knives)
-    t0 = time.perf_counter()
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    with (
-        kn.DatasetWriter(ctx.out, meta, workers=8) as w,
-        tqdm(total=total, desc="knife images", disable=ctx.json) as bar,
-    ):
-        for k, (knife, cam) in enumerate(knives):
-            scale = NOMINAL_LENGTH_MM / knife.length_mm if cfg.source_knives else 1.0
-            gen = kn.generate(knife, cam, n_states=n_states, frames_per_state=fps, profile=cfg.profile,
-                              seed=cfg.seed * 1000 + k, device=str(ctx.device), batch_worlds=bw, workers=workers,
-                              phi_max_deg=cfg.phi_max_deg, state_offset=k * n_states)  # fmt: skip
-            for batch in gen:
-                labels = batch["labels"].copy()
-                labels[:, :2] *= scale
-                lo, hi = np.minimum(lo, labels.min(0)), np.maximum(hi, labels.max(0))
-                for i in range(len(labels)):
-                    params = {c: v[i] for c, v in batch["params"].items()}
-                    if cfg.source_knives:
-                        params.update(knife_length_mm=knife.length_mm, knife_width_mm=knife.width_mm,
-                                      knife_thickness_mm=knife.thickness_mm, dot_pitch_mm=knife.dot_pitch_mm,
-                                      dx_true_mm=batch["labels"][i, 0], dz_true_mm=batch["labels"][i, 1])  # fmt: skip
-                    sid = int(batch["state_ids"][i])
-                    w.add(batch["rgb"][i], batch["depth"][i], labels[i], state_id=sid, split=splits[sid], params=params)
-                bar.update(len(labels))
-    dt = time.perf_counter() - t0
-    out = {
-        "images": total,
-        "knives": len(knives),
-        "images_per_s_incl_writing": total / dt,
-        "label_min": dict(zip(("dx_mm", "dz_mm", "dphi_deg"), lo.tolist(), strict=True)),
-        "label_max": dict(zip(("dx_mm", "dz_mm", "dphi_deg"), hi.tolist(), strict=True)),
-        "dataset_hash": kn.dataset_hash(ctx.out),
-        "dataset": str(ctx.out),
-    }
-    log.info("dataset: %d images in %.1f s (%.0f/s)", total, dt, total / dt)
-    return out
+    split = dict(zip(("train", "val", "test"), cfg.fractions, strict=True)) if cfg.split == "auto" else cfg.split
+    return kn.write_stream_dataset(ctx.out, cfg.profile, n_states=n_states, frames_per_state=fps, seed=cfg.seed,
+                                   split=split, device=ctx.device, batch=cfg.batch_worlds, camera=cfg.camera,
+                                   knife=cfg.knife, progress=not ctx.json)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -182,6 +111,9 @@ class KnifeTrainConfig(Config):
 
     Attributes:
         data: dataset folder (its ``train`` and ``val`` splits are used; ``test`` for the study).
+        stream: run the streamed recipe instead (``knife_net.run_stream_recipe``: seeded val/test/OOD sets on disk,
+            training from scratch on fresh device-rendered frames, evaluation per OOD family, ``knife_estimator.pt``).
+        recipe: the streamed recipe's settings (``knife_net.StreamRecipe``; ``--set recipe.train.epochs=…``).
         pretrained: knife checkpoint to transfer from (``train`` only; empty = ``train.weights``).
         samples: the MAE-vs-target-samples study: for each n, a transfer run and a from-scratch run on n
             training frames (empty = one run on all frames).
@@ -199,6 +131,8 @@ class KnifeTrainConfig(Config):
     """
 
     data: str = ""
+    stream: bool = False
+    recipe: Any = None
     pretrained: str = ""
     samples: tuple[int, ...] = ()
     study_steps: int = 600
@@ -211,9 +145,14 @@ class KnifeTrainConfig(Config):
     def __post_init__(self) -> None:
         if self.train is None or isinstance(self.train, dict):
             self.train = _knife().TrainConfig.from_dict(self.train or {})
+        if self.recipe is None or isinstance(self.recipe, dict):
+            self.recipe = _knife().StreamRecipe.from_dict(self.recipe or {})
 
     def validate(self) -> None:
         super().validate()
+        if self.stream:
+            check(not self.data, "data", self.data, "no dataset with --stream (the recipe renders its own)")
+            return
         check(bool(self.data) and Path(self.data, "meta.json").is_file(), "data", self.data, "a dataset folder")
         check(self.pretrained == "" or Path(self.pretrained).is_file(), "pretrained", self.pretrained, "a checkpoint")
         check(all(int(n) >= 1 for n in self.samples), "samples", self.samples, "ints >= 1")
@@ -227,6 +166,14 @@ class KnifeTrainConfig(Config):
 
 def _train_args(p) -> None:
     p.add_argument("--data", dest="cfg_data", default=None, metavar="DIR", help="dataset folder")
+    p.add_argument(
+        "--stream",
+        dest="cfg_stream",
+        action="store_const",
+        const=True,
+        default=None,
+        help="the streamed recipe: train on fresh device-rendered frames (knife_net.run_stream_recipe)",
+    )
     p.add_argument("--pretrained", dest="cfg_pretrained", default=None, metavar="CKPT", help="transfer from CKPT")
     p.add_argument("--samples", dest="cfg_samples", type=int, nargs="+", default=None, help="MAE-vs-samples study")
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
@@ -306,6 +253,8 @@ def train_cmd(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     from tqdm.auto import tqdm
 
     kn = _knife()
+    if cfg.stream:
+        return _stream_recipe(cfg, ctx)
     tcfg = _train_cfg(cfg, ctx)
     if not cfg.samples:
         tr, va = _load(cfg, "train", "val")
@@ -333,6 +282,22 @@ def train_cmd(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     return {"study": rows, "table_md": table, "png": str(ctx.out / "mae_vs_samples.png")}
 
 
+def _stream_recipe(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
+    import shlex
+    import sys
+
+    kn = _knife()
+    r = cfg.recipe
+    if cfg.quick:
+        tiny = kn.PreprocessParams(input_size=64, blur_sigma_px=1.0)
+        t = dataclasses.replace(r.train, epochs=2, steps_per_epoch=2, batch_size=16)
+        r = dataclasses.replace(r, batch=16, val_states=8, test_states=8, ood_states=4, preprocess=tiny, train=t)
+    command_line = "cfw " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "cfw knife train"
+    res = kn.run_stream_recipe(r, ctx.out, ctx.device, progress=not ctx.json, command=command_line)
+    (sys.stderr if ctx.json else sys.stdout).write(res["table_md"])
+    return res
+
+
 def study_table(rows: list[dict]) -> str:
     """Markdown: MAE per variable vs target samples, transfer vs scratch."""
     lines = [
@@ -353,60 +318,78 @@ class KnifeEvalConfig(Config):
     """Evaluate a checkpoint.
 
     Attributes:
-        checkpoint: the knife checkpoint.
+        checkpoint: the knife checkpoint, or ``pretrained`` (the one shipped with the package).
         data: dataset folder; ``split`` of it is evaluated.
         split: split name (``test``; ``all`` for every frame).
-        ood: optional out-of-distribution dataset folder (every frame evaluated).
+        ood: out-of-distribution dataset folders (every frame of each; named by their profile, e.g. ``ood_camera``).
         batch_size: evaluation batch (0 = auto: 1024 on CUDA, 128 on the CPU).
     """
 
     checkpoint: str = ""
     data: str = ""
     split: str = "test"
-    ood: str = ""
+    ood: tuple[str, ...] = ()
     batch_size: int = 0
 
     def validate(self) -> None:
         super().validate()
-        check(Path(self.checkpoint).is_file(), "checkpoint", self.checkpoint, "an existing checkpoint file")
+        ok = self.checkpoint == "pretrained" or Path(self.checkpoint).is_file()
+        check(ok, "checkpoint", self.checkpoint, "an existing checkpoint file or 'pretrained'")
         check(Path(self.data, "meta.json").is_file(), "data", self.data, "a dataset folder")
-        check(self.ood == "" or Path(self.ood, "meta.json").is_file(), "ood", self.ood, "a dataset folder or ''")
+        for d in self.ood:
+            check(Path(d, "meta.json").is_file(), "ood", d, "dataset folders")
         check(isinstance(self.batch_size, int) and self.batch_size >= 0, "batch_size", self.batch_size,
               "an int >= 0 (0 = auto)")  # fmt: skip
 
 
 def _eval_args(p) -> None:
-    p.add_argument("--checkpoint", dest="cfg_checkpoint", default=None, metavar="CKPT", help="checkpoint")
+    p.add_argument("--checkpoint", dest="cfg_checkpoint", default=None, metavar="CKPT",
+                   help="checkpoint file, or 'pretrained' (the shipped one)")  # fmt: skip
     p.add_argument("--data", dest="cfg_data", default=None, metavar="DIR", help="dataset folder")
-    p.add_argument("--ood", dest="cfg_ood", default=None, metavar="DIR", help="out-of-distribution dataset folder")
+    p.add_argument("--ood", dest="cfg_ood", nargs="+", default=None, metavar="DIR",
+                   help="out-of-distribution dataset folders (one per factor family)")  # fmt: skip
 
 
-@command("knife eval", "MAE/p95/R² of a checkpoint on a split (and an OOD set), predicted-vs-true PNG, predictions.csv",
-         KnifeEvalConfig, add_arguments=_eval_args)  # fmt: skip
+@command("knife eval", "MAE/p95/R² of a checkpoint on a split and per OOD family, predicted-vs-true PNGs, "
+         "predictions.csv", KnifeEvalConfig, add_arguments=_eval_args)  # fmt: skip
 def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
-    """Metrics with the issue's keys; ``ood`` nested when an OOD set is given."""
+    """Metrics with the issue's keys; one nested entry per OOD set, ``ood_ratio`` per family; prints the table."""
+    import sys
+
     kn = _knife()
-    model, ck = kn.load_checkpoint(cfg.checkpoint)
-    out: dict[str, Any] = {"checkpoint": str(cfg.checkpoint), "dataset_hash_trained_on": ck.get("dataset_hash")}
-    sets = [("", cfg.data, None if cfg.split == "all" else cfg.split)]
-    if cfg.ood:
-        sets.append(("ood", cfg.ood, None))
-    for name, root, split in sets:
-        ds = kn.load_dataset(root, split=split)
-        pred = kn.predict(model, ds, str(ctx.device), batch_size=cfg.batch_size)
-        m = kn.metrics_from_predictions(pred, ds.labels, model.label_ranges)
-        suffix = "_" + name if name else ""
-        kn.plot_pred_vs_true(pred, ds.labels, ctx.path(f"pred_vs_true{suffix}.png"),
-                             title=f"{Path(root).name} ({split or 'all'})")  # fmt: skip
-        atomic_write_text(ctx.path(f"predictions{suffix}.csv"), _predictions_csv(ds.ids, ds.labels, pred))
-        m["dataset"] = str(root)
-        if name:
-            out[name] = m
-        else:
+    ckpt = str(kn.pretrained_checkpoint()) if cfg.checkpoint == "pretrained" else cfg.checkpoint
+    model, ck = kn.load_checkpoint(ckpt)
+    split = None if cfg.split == "all" else cfg.split
+    ds = kn.load_dataset(cfg.data, split=split)
+    src = {"generator": ck.get("train_source") or {}}
+    out: dict[str, Any] = {"checkpoint": ckpt, "dataset_hash_trained_on": ck.get("dataset_hash")}
+    sets = [("test", ds)] + [(_set_name(d), kn.load_dataset(d)) for d in cfg.ood]
+    for name, d in sets:
+        if kn.shared_states(src, d.meta) or (name != "test" and kn.shared_states(ds.meta, d.meta)):
+            log.warning("%s (%s) repeats deformation states of the training run or of the test set: its errors are "
+                        "not held-out errors (make sets with distinct seeds)", name, d.root)  # fmt: skip
+        pred = kn.predict(model, d, str(ctx.device), batch_size=cfg.batch_size)
+        m = kn.metrics_from_predictions(pred, d.labels, model.label_ranges)
+        m["dataset"] = str(d.root)
+        suffix = "" if name == "test" else "_" + name
+        kn.plot_pred_vs_true(pred, d.labels, ctx.path(f"pred_vs_true{suffix}.png"), title=f"{name} ({d.root.name})")
+        atomic_write_text(ctx.path(f"predictions{suffix}.csv"), _predictions_csv(d.ids, d.labels, pred))
+        if name == "test":
             out.update(m)
-    if cfg.ood:
-        out["ood_ratio"] = {k: out["ood"][k] / out[k] for k in ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")}
+            out["test"] = m
+        else:
+            out[name] = m
+    keys = ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")
+    out["ood_ratio"] = {n: {k: out[n][k] / out[k] for k in keys} for n, _ in sets[1:]}
+    table = kn.mae_table(out)
+    atomic_write_text(ctx.path("mae_table.md"), table)
+    (sys.stderr if ctx.json else sys.stdout).write(table)
     return out
+
+
+def _set_name(root: str) -> str:
+    gen = _knife().read_meta(root).get("generator") or {}
+    return str(gen.get("profile") or Path(root).name)
 
 
 def _predictions_csv(ids, labels: np.ndarray, pred: np.ndarray) -> str:
@@ -414,93 +397,6 @@ def _predictions_csv(ids, labels: np.ndarray, pred: np.ndarray) -> str:
     rows = ["id,dx_mm,dz_mm,dphi_deg,pred_dx_mm,pred_dz_mm,pred_dphi_deg"]
     rows += [f"{i}," + ",".join(f"{v:.6g}" for v in (*t, *p)) for i, t, p in zip(ids, labels, pred, strict=True)]
     return "\n".join(rows) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------- report
-
-
-@dataclasses.dataclass
-class KnifeReportConfig(Config):
-    """Render the issue-5 results from finished runs.
-
-    Attributes:
-        eval: ``metrics.json`` of a ``cfw knife eval`` run (with ``--ood``).
-        study: ``study.json`` of a ``cfw knife train --samples …`` run.
-        bench: JSON of ``cfw knife bench`` runs (CPU and/or GPU).
-        results_md: markdown file whose issue-5 section is updated.
-        note: one line about where the runs were made (machine, card).
-    """
-
-    eval: str = ""
-    study: str = ""
-    bench: tuple[str, ...] = ()
-    results_md: str = "docs/RESULTS.md"
-    note: str = ""
-
-
-THESIS = {"mae_dx_mm": 0.61, "mae_dz_mm": 0.93, "mae_dphi_deg": 1.88}
-GOALS = {"mae_dx_mm": 0.30, "mae_dz_mm": 0.45, "mae_dphi_deg": 0.9}
-
-
-def eval_table(m: dict) -> str:
-    """Markdown: in-distribution and OOD metrics against the issue's bars and the thesis."""
-    keys = (("mae_dx_mm", "p95_dx_mm", "dx_mm", "Δx (mm)"), ("mae_dz_mm", "p95_dz_mm", "dz_mm", "Δz (mm)"),
-            ("mae_dphi_deg", "p95_dphi_deg", "dphi_deg", "Δφ (°)"))  # fmt: skip
-    lines = [
-        "| variable | MAE test | p95 test | R² | % of range | goal | MAE OOD | OOD/ID | thesis (real data) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for mae, p95, short, label in keys:
-        ood = m.get("ood", {})
-        r2 = m["r2"][short] if isinstance(m.get("r2"), dict) else m.get("r2")
-        pct = m["pct_range"][short] if isinstance(m.get("pct_range"), dict) else m.get("pct_range")
-        o = f"{ood[mae]:.3f}" if ood else "—"
-        ratio = f"{ood[mae] / m[mae]:.2f}" if ood else "—"
-        r2, pct = ("—" if r2 is None else f"{r2:.4f}"), ("—" if pct is None else f"{pct:.2f} %")
-        lines.append(f"| {label} | {m[mae]:.3f} | {m[p95]:.3f} | {r2} | {pct} | ≤ {GOALS[mae]} | {o} | "
-                     f"{ratio} | {THESIS[mae]} |")  # fmt: skip
-    n_ood = m.get("ood", {}).get("n", 0)
-    return "\n".join(lines) + f"\n\nTest frames: {m.get('n')}; OOD frames: {n_ood}.\n"
-
-
-@command("knife report", "write the issue-5 results tables into docs/RESULTS.md from finished runs",
-         KnifeReportConfig)  # fmt: skip
-def report(cfg: KnifeReportConfig, ctx: RunContext) -> dict:
-    """Upsert one block per available input."""
-    done = []
-    head = f"{cfg.note}\n\n" if cfg.note else ""
-    if cfg.eval:
-        m = json.loads(Path(cfg.eval).read_text())
-        text = f"### Accuracy (held-out synthetic test set and OOD set)\n\n{head}Produced by `cfw knife eval` " \
-               f"({Path(cfg.eval).parent.name}).\n\n" + eval_table(m)  # fmt: skip
-        upsert_results_md(cfg.results_md, SECTION, "issue5:eval", text)
-        done.append("eval")
-    if cfg.study:
-        rows = json.loads(Path(cfg.study).read_text())["rows"]
-        text = (
-            "### MAE vs number of target samples (transfer vs from scratch)\n\n"
-            + head
-            + "Produced by `cfw knife train --samples …`; plot `mae_vs_samples.png` in that run.\n\n"
-            + study_table(rows)
-        )
-        upsert_results_md(cfg.results_md, SECTION, "issue5:study", text)
-        done.append("study")
-    if cfg.bench:
-        parts = [bench_table(json.loads(Path(b).read_text())) for b in cfg.bench]
-        text = (
-            "### Runtime and simulator throughput\n\n" + head + "Produced by `cfw knife bench`.\n\n" + "\n".join(parts)
-        )
-        upsert_results_md(cfg.results_md, SECTION, "issue5:bench", text)
-        done.append("bench")
-    return {"updated": done, "results_md": cfg.results_md}
-
-
-def bench_table(b: dict) -> str:
-    """Markdown rows of one ``cfw knife bench`` result."""
-    lines = [f"Device: {b.get('device_name', '?')}", "", "| row | value | goal |", "|---|---|---|"]
-    for r in b.get("summary", []):
-        lines.append(f"| {r['row']} | {r['value']} | {r.get('goal', '')} |")
-    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------------------------- bench

@@ -172,19 +172,46 @@ class PT1:
             raise ValueError(f"cutoff = {cutoff!r}: expected a finite number > 0 Hz")
         return cls(1.0 / (2 * math.pi * cutoff), dt)
 
-    def reset(self, y0: Any = None) -> None:
-        """Clear the state, or start at output ``y0``."""
-        self.state = None if y0 is None else (y0 if _is_torch(y0) else np.asarray(y0, float))
+    def reset(self, y0: Any = None, mask: Any = None) -> None:
+        """Clear the state, or start at output ``y0``; ``mask`` (bool, batch shape) restarts only those entries.
+
+        A torch state of the same shape is overwritten in place (``torch.where``), so a captured graph that
+        reads it stays valid; ``y0`` is copied, never aliased.
+        """
+        if y0 is None:
+            if mask is not None:
+                raise ValueError("mask: needs y0 (the value the masked entries restart at)")
+            self.state = None
+            return
+        if not _is_torch(y0):
+            y0 = np.asarray(y0, float)
+        same = self.state is not None and _is_torch(self.state) == _is_torch(y0)
+        if not (same and tuple(np.shape(self.state)) == tuple(y0.shape)):
+            if mask is not None:
+                raise ValueError(f"mask: needs an existing state like y0 {tuple(y0.shape)}, got {self.state!r}")
+            self.state = y0.clone() if _is_torch(y0) else y0.copy()
+        elif _is_torch(y0):
+            y0 = y0.to(self.state)
+            self.state.copy_(y0 if mask is None else y0.where(mask, self.state))
+        else:
+            self.state = y0.copy() if mask is None else np.where(mask, y0, self.state)
 
     def step(self, x: Any) -> Any:
-        """One sample ``x (*batch)``; without :meth:`reset` the filter starts from rest (``y = 0``)."""
+        """One sample ``x (*batch)``; without :meth:`reset` the filter starts from rest (``y = 0``).
+
+        On torch the state is updated in place (no allocation, no host sync: graph-capturable once the state
+        exists) and the returned tensor *is* the state, overwritten by the next step (clone to keep it).
+        """
         if not _is_torch(x):
             x = np.asarray(x, float)
         if self.state is None:
             self.state = x * 0.0
         elif tuple(np.shape(self.state)) != tuple(x.shape):
             raise ValueError(f"x has shape {tuple(x.shape)}, the PT1 state {tuple(np.shape(self.state))}")
-        self.state = self.a * self.state + (1.0 - self.a) * x
+        if _is_torch(self.state):
+            self.state.mul_(self.a).add_(x, alpha=1.0 - self.a)
+        else:
+            self.state = self.a * self.state + (1.0 - self.a) * x
         return self.state
 
     def filter(self, x: Any) -> Any:
@@ -192,7 +219,7 @@ class PT1:
         if _is_torch(x):
             import torch
 
-            return torch.stack([self.step(x[..., k]) for k in range(x.shape[-1])], -1)
+            return torch.stack([self.step(x[..., k]).clone() for k in range(x.shape[-1])], -1)
         x = np.asarray(x, float)
         y0 = np.zeros(x.shape[:-1]) if self.state is None else np.asarray(self.state, float)
         y, zf = scipy.signal.lfilter([1.0 - self.a], [1.0, -self.a], x, axis=-1, zi=(self.a * y0)[..., None])

@@ -10,6 +10,7 @@ from ._dmp import *  # noqa: F403
 from ._drill import *  # noqa: F403
 from ._filters import *  # noqa: F403
 from ._forward_dynamics import *  # noqa: F403
+from ._inclination import *  # noqa: F403
 from ._replay import *  # noqa: F403
 from ._servo import *  # noqa: F403
 from ._stability import *  # noqa: F403

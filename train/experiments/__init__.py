@@ -124,3 +124,5 @@ def load(name: str) -> ModuleType:
 
 # ---------------------------------------------------------------------------- the declared experiments
 # (one line each; keep them in thesis order)
+register("eq6.18", "knife-inclination PI by pole placement: 7 % overshoot, 455 ms settling", "§6.3.1, Eq 6.18",
+         "train.experiments.pi_design")  # fmt: skip

@@ -72,9 +72,6 @@ __all__ = [
     "rotate_about_tip",
 ]
 
-# columns x_K, y_K, z_K of the tip frame in M for an undeformed blade (Δφ = 0)
-_R0 = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
-
 
 # ------------------------------------------------------------------------------------------ geometry
 def _tensor(x: Any, name: str, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, bool]:
@@ -92,6 +89,16 @@ def _check_last(t: torch.Tensor, shape: tuple[int, ...], name: str) -> None:
     if t.ndim < len(shape) or tuple(t.shape[t.ndim - len(shape) :]) != shape:
         want = "(..., " + ", ".join(map(str, shape)) + ")"
         raise ValueError(f"{name} has shape {tuple(t.shape)}: expected {want}")
+
+
+def _scalar_or(x: Any, name: str, like: torch.Tensor, shape: tuple[int, ...] | None = None) -> Any:
+    """A Python number stays one (no host-to-device copy inside a captured graph); else a tensor (of ``shape``)."""
+    if isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool):
+        return float(x)
+    t, _ = _tensor(x, name, like.dtype)
+    if shape is not None and tuple(t.shape) not in ((), tuple(shape)):
+        raise ValueError(f"{name} has shape {tuple(t.shape)}: expected a scalar or {tuple(shape)}")
+    return t.to(like.device)
 
 
 def _rot_x(angle: torch.Tensor) -> torch.Tensor:
@@ -118,13 +125,12 @@ def knife_tip_transform(shape: Any, length_mm: Any = 100.0, T_flange_mount: Any 
     """
     s, is_t = _tensor(shape, "shape", dtype)
     _check_last(s, (3,), "shape (Δx mm, Δz mm, Δφ deg)")
-    L, _ = _tensor(length_mm, "length_mm", s.dtype)
-    if L.ndim > 1 or (L.ndim == 1 and L.shape[0] != 1 and tuple(L.shape) != tuple(s.shape[:-1])):
-        raise ValueError(f"length_mm has shape {tuple(L.shape)}: expected a scalar or {tuple(s.shape[:-1])}")
-    L = L.to(s.device).reshape(-1)[0] if L.numel() == 1 else L.to(s.device)
-    R0 = torch.tensor(_R0, dtype=s.dtype, device=s.device)
-    R = R0 @ _rot_x(torch.deg2rad(s[..., 2]))
-    p = torch.stack([L - s[..., 0], torch.zeros_like(s[..., 1]), s[..., 1]], -1) * 1e-3
+    L = _scalar_or(length_mm, "length_mm", s, s.shape[:-1])
+    c, sn = torch.cos(torch.deg2rad(s[..., 2])), torch.sin(torch.deg2rad(s[..., 2]))
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    rows = [[zero, sn, c], [-one, zero, zero], [zero, -c, sn]]  # R0 · Rot_x(Δφ), built on the device
+    R = torch.stack([torch.stack(r, -1) for r in rows], -2)
+    p = torch.stack([L - s[..., 0], zero, s[..., 1]], -1) * 1e-3
     T = make_transform(R, p)
     if T_flange_mount is not None:
         TFM, _ = _tensor(T_flange_mount, "T_flange_mount", s.dtype)
@@ -178,10 +184,12 @@ def rotate_about_tip(T_B_K: Any, T_F_K: Any, dalpha: Any):
     """
     TBK, t1 = _tensor(T_B_K, "T_B_K")
     TFK, t2 = _tensor(T_F_K, "T_F_K", TBK.dtype)
-    da, t3 = _tensor(dalpha, "dalpha", TBK.dtype)
     _check_last(TBK, (4, 4), "T_B_K")
     _check_last(TFK, (4, 4), "T_F_K")
-    TFK, da = TFK.to(TBK.device), da.to(TBK.device)
+    t3 = isinstance(dalpha, torch.Tensor)
+    da = _scalar_or(dalpha, "dalpha", TBK)
+    TFK = TFK.to(TBK.device)
+    da = torch.full((), da, dtype=TBK.dtype, device=TBK.device) if isinstance(da, float) else da
     batch = torch.broadcast_shapes(TBK.shape[:-2], TFK.shape[:-2], da.shape)
     dT = make_transform(_rot_x(da), torch.zeros(*da.shape, 3, dtype=TBK.dtype, device=TBK.device))
     T = mm(mm(TBK.expand(*batch, 4, 4), dT.expand(*batch, 4, 4)), invert_transform(TFK).expand(*batch, 4, 4))
@@ -220,6 +228,14 @@ class SecondOrderPlant(NamedTuple):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"plant.{n} = {v!r}: expected a finite number > 0 (a stable, damped plant)")
         return SecondOrderPlant(g, a2, a1)
+
+
+def _as_plant(plant: Any) -> SecondOrderPlant:
+    if not isinstance(plant, SecondOrderPlant):
+        if not (isinstance(plant, tuple | list) and len(plant) == 3):
+            raise TypeError(f"plant = {plant!r}: expected a SecondOrderPlant or (gain, a2, a1)")
+        plant = SecondOrderPlant(*plant)
+    return plant.validate()
 
 
 EQ_6_18 = SecondOrderPlant(1.63, 0.0043, 0.1036)
@@ -291,7 +307,7 @@ def pi_step_response(
     Returns:
         ``(t (N,), y (N,))``.
     """
-    plant = plant.validate()
+    plant = _as_plant(plant)
     t_end = _pos("t_end", t_end)
     if T is None:
         t = np.linspace(0.0, t_end, 4001)
@@ -366,7 +382,7 @@ def design_inclination_pi(
     the thesis's 7 % / 455 ms into a 2 % band.
 
     Args:
-        plant: Open loop ``K / (a2 s² + a1 s + 1)``.
+        plant: Open loop ``K / (a2 s² + a1 s + 1)`` (a :class:`SecondOrderPlant` or ``(K, a2, a1)``).
         overshoot: Target overshoot (fraction, ``0 < overshoot < 1``).
         settling: Target settling time [s] into ``1 ± band``.
         band: Settling band (fraction).
@@ -376,9 +392,7 @@ def design_inclination_pi(
     Raises:
         ValueError: on bad arguments, or when no placement meets the specs.
     """
-    plant = plant.validate() if isinstance(plant, SecondOrderPlant) else None
-    if plant is None:
-        raise TypeError("plant: expected a SecondOrderPlant(gain, a2, a1)")
+    plant = _as_plant(plant)
     if not (isinstance(overshoot, int | float) and 0 < overshoot < 1):
         raise ValueError(f"overshoot = {overshoot!r}: expected a fraction 0 < overshoot < 1 (0.07 = 7 %)")
     settling = _pos("settling", settling)

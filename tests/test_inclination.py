@@ -112,7 +112,7 @@ def test_100hz_pi_meets_10pct_and_0_55s(design):
 @pytest.mark.parametrize("spec, plant", [((0.10, 0.5, 0.05), EQ618), ((0.05, 0.4, 0.02), (2.5, 0.002, 0.07))])
 def test_design_on_other_bands_and_plants(spec, plant):
     overshoot, settling, band = spec
-    d = ctl.design_inclination_pi(ctl.SecondOrderPlant(*plant), overshoot, settling, band)
+    d = ctl.design_inclination_pi(plant, overshoot, settling, band)  # (K, a2, a1) tuples are accepted
     t = np.arange(0, 3.0, 1e-5)
     os_, ts = _metrics(t, _ode_step(plant, d.kp, d.ki, t), band)
     assert abs(os_ - overshoot) < 1e-4 and abs(ts - settling) < 1e-4, f"{plant}, {spec}: {os_:.5f}, {ts:.5f} s"
@@ -127,7 +127,9 @@ def test_design_rejects_bad_arguments():
     with pytest.raises(ValueError, match="T"):
         ctl.design_inclination_pi(T=0.2)
     with pytest.raises(TypeError, match="plant"):
-        ctl.design_inclination_pi((1.63, 0.0043, 0.1036))
+        ctl.design_inclination_pi("eq6.18")
+    with pytest.raises(ValueError, match="gain"):
+        ctl.design_inclination_pi((0.0, 0.0043, 0.1036))
     with pytest.raises(ValueError, match="no PI pole placement"):
         ctl.design_inclination_pi(settling=0.02)  # far faster than the plant allows with a 2-gain PI
 
@@ -451,6 +453,57 @@ def test_pt1_runs_batched_in_place_on_torch():
     g.reset(y0)
     g.step(torch.zeros(8, 3, dtype=torch.float64))
     assert float(y0.sum()) == 24.0, "reset copies y0, the in-place step must not write into it"
+
+
+# ------------------------------------------------------------------------------- one captured outer tick
+def _outer_tick(kf, pi, pt1, z, mask, delay, z_desired, T_B_F, T_F_M):
+    """Kalman → shape → Eq 6.15 → PI → Eq 6.16 → PT1 on the correction angle, as the plastering loop does."""
+    est = kf.step(z, mask, delay)
+    T_F_K = ctl.knife_tip_transform(est, 100.0, T_F_M)
+    T_B_K = T_B_F @ T_F_K
+    err = ctl.inclination_error(z_desired, T_B_K[:, :3, 2], T_B_K[:, :3, 0])
+    u = pt1.step(pi.step(err))
+    return ctl.rotate_about_tip(T_B_K, T_F_K, u)
+
+
+def test_the_outer_tick_replays_in_a_cuda_graph(device):
+    if not device.is_cuda:
+        pytest.skip("CUDA graphs need a GPU; on the CPU the same code runs eagerly in the other tests")
+    dev, B = device.torch, 256
+    rng = np.random.default_rng(11)
+
+    def build():
+        kf = ctl.KalmanUpsampler(B, device=dev)
+        kf.reset(torch.zeros(B, 3, device=dev, dtype=torch.float64))
+        pi = ctl.InclinationPI(torch.full((B,), 0.228, device=dev, dtype=torch.float64), 4.97)
+        pt1 = ctl.PT1(0.02, 0.01)
+        pt1.reset(torch.zeros(B, device=dev, dtype=torch.float64))
+        return kf, pi, pt1
+
+    T_F_M = torch.eye(4, dtype=torch.float64, device=dev)
+    T_B_F = torch.eye(4, dtype=torch.float64, device=dev).repeat(B, 1, 1)
+    zd = torch.tensor([0.7071, 0.0, 0.7071], dtype=torch.float64, device=dev).expand(B, 3)
+    z = torch.zeros(B, 3, dtype=torch.float64, device=dev)
+    mask = torch.zeros(B, dtype=torch.bool, device=dev)
+    delay = torch.full((B,), 3.0, dtype=torch.float64, device=dev)
+    eager, graphed = build(), build()
+    side = torch.cuda.Stream(dev)
+    side.wait_stream(torch.cuda.current_stream(dev))
+    with torch.cuda.stream(side):  # warm-up on a side stream, as torch requires before capture
+        warm = build()
+        _outer_tick(*warm, z, mask, delay, zd, T_B_F, T_F_M)
+    torch.cuda.current_stream(dev).wait_stream(side)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = _outer_tick(*graphed, z, mask, delay, zd, T_B_F, T_F_M)
+    for k in range(60):
+        z.copy_(torch.as_tensor(rng.normal([3.0, 10.0, 20.0], 1.0, (B, 3)), device=dev))
+        mask.copy_(torch.as_tensor(rng.random(B) < 0.33, device=dev))
+        g.replay()
+        ref = _outer_tick(*eager, z, mask, delay, zd, T_B_F, T_F_M)
+        torch.testing.assert_close(out, ref, rtol=0, atol=1e-12, msg=f"replay {k} vs eager")
+    torch.testing.assert_close(graphed[0].x, eager[0].x, rtol=0, atol=1e-12)
+    torch.testing.assert_close(graphed[1].integral, eager[1].integral, rtol=0, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------- identification

@@ -34,6 +34,7 @@ from ._core import OBS_NAMES, ContactBatch
 from ._demo import demo_step
 from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_max, stable_intervals
 from ._params import ImpedanceSpace
+from ._plaster import PlasterBatch, PlasterConfig, episode_metrics
 from ._sb3 import SB3VecEnv
 from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
 from ._vector import ContactImpedanceVectorEnv
@@ -63,12 +64,15 @@ __all__ = [
     "LateralConfig",
     "LoopCase",
     "MujocoConfig",
+    "PlasterBatch",
+    "PlasterConfig",
     "RewardConfig",
     "SB3VecEnv",
     "SensorConfig",
     "ServoConfig",
     "TuneConfig",
     "default_config",
+    "episode_metrics",
     "demo_step",
     "evaluate_params",
     "loop_poles",

@@ -6,6 +6,7 @@ Public API only; each topic lives in a ``_``-prefixed module that declares its `
 """
 
 from ._augment import *  # noqa: F403
+from ._contact import *  # noqa: F403
 from ._dataset import *  # noqa: F403
 from ._demo import *  # noqa: F403
 from ._elastica import *  # noqa: F403

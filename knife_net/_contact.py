@@ -9,11 +9,11 @@ The surface pushes the tip along ``n`` with ``N ≥ 0``, and kinetic friction ``
 blade axis ``x_M`` and the surface). In units of ``L`` the tip depends only on ``α = F L² / EI`` and ``β``.
 
 :class:`ContactTable` tabulates, for a friction coefficient, the elastica tip over a grid of inclinations ``θ`` and
-loads ``α`` — solved in closed form up to one quadrature (:func:`elastica_quad`) — together with the tip's height over the mount along ``n``, which rises
-monotonically with ``α``; :meth:`ContactTable.solve` inverts it: from the mount's height over the surface under the
-tip it returns ``α``, the shape ``(Δx, Δz, Δφ)`` and the force, for every world at once, with no host
-synchronization. ``tests/test_knife_contact.py`` checks it against ``scipy.integrate.solve_bvp`` (the elastica of
-:mod:`knife_net._elastica`).
+loads ``α`` — solved in closed form up to one quadrature (:func:`elastica_quad`) — with the tip's height over
+the mount along ``n``, which rises monotonically with ``α``; :meth:`ContactTable.solve` inverts it: from the
+mount's height over the surface under the tip it returns ``α``, the shape ``(Δx, Δz, Δφ)`` and the force, for
+every world at once, with no host synchronization. ``tests/test_knife_contact.py`` checks it against
+``scipy.integrate.solve_bvp`` (the elastica of :mod:`knife_net._elastica`).
 """
 
 from __future__ import annotations

@@ -436,6 +436,22 @@ class KnifeEstimator:
                     return entry.y
             return self._fn(x)
 
+    def forward_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 frames ``(B, H, W, 3)`` (RGB) on the estimator's device → float32 estimates ``(B, 3)`` there.
+
+        The device path (torch backend): :class:`DevicePreprocess` and the network, with no CUDA graph of its own
+        and no host synchronization, so a caller can capture it inside its own graph (the plastering loop does).
+        On the CPU with the OpenCV backend the frames go through the OpenCV path (:meth:`predict`).
+        """
+        if not isinstance(frames, torch.Tensor) or frames.dtype != torch.uint8 or frames.ndim != 4:
+            raise ValueError(f"frames: expected a uint8 (B, H, W, 3) tensor, got {_describe(frames)}")
+        if frames.device != self.device.torch or frames.shape[-1] != 3:
+            raise ValueError(f"frames: expected (B, H, W, 3) on {self.device.torch}, got {_describe(frames)}")
+        if self._cvnet is not None or not self.device_preprocess:
+            return torch.from_numpy(self.predict(frames.cpu().numpy())).float().to(self.device.torch)
+        with torch.no_grad():
+            return self._forward(frames, (int(frames.shape[1]), int(frames.shape[2]))).float()
+
     def _check_input_shape(self, shape: tuple[int, ...]) -> None:
         if len(shape) != 4 or shape[1:] != self.input_shape or shape[0] < 1:
             raise ValueError(f"x: expected shape (B >= 1, {', '.join(map(str, self.input_shape))}), got {shape}")

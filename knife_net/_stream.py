@@ -564,7 +564,8 @@ class KnifeStream:
         self._depth_t = t(self._depth16).view(batch, H, W)
         self.gen = torch.Generator(device=self.tdev)
         self.k = 0
-        self._graph = None
+        self._graphs: dict[int, Any] = {}
+        self.use_graph = True  # replay the settle from a Warp graph on CUDA (off while a caller captures)
         self.preprocess = preprocess
         self._pre = DevicePreprocess(preprocess, H, W).to(self.tdev) if preprocess is not None else None
         betas = tuple(np.linspace(-30.0, 45.0, 6).round(6))
@@ -584,7 +585,9 @@ class KnifeStream:
         wp = self._wp
         if not self.device.is_cuda:
             return wp.ScopedDevice(self.device.warp)
-        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.tdev)))
+        # inside a caller's graph capture, joining another stream would break it (CUDA error 905)
+        sync = not torch.cuda.is_current_stream_capturing()
+        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.tdev)), sync_enter=sync)
 
     # ------------------------------------------------------------------------------------------- set-up
     def _index_model(self) -> None:
@@ -722,36 +725,45 @@ class KnifeStream:
             "mu": mu,
         }
 
-    def _settle(self, loads: dict[str, torch.Tensor]) -> None:
+    def _settle(self, loads: dict[str, torch.Tensor], steps: int | None = None, warm: bool = False) -> None:
+        """Dead tip loads ``fx_n, fz_n, moment_nm`` ``(B,)`` → the quasi-static equilibrium in ``steps`` steps.
+
+        ``warm`` starts from the current state (a load close to the last one needs few steps), else from the
+        undeformed blade.
+        """
+        steps = steps or self.settle_steps
         xf = self._xfrc
         xf.zero_()
         xf[:, self.tip_body, 0] = loads["fx_n"].to(xf.dtype)
         xf[:, self.tip_body, 2] = loads["fz_n"].to(xf.dtype)
         xf[:, self.tip_body, 4] = (-loads["moment_nm"]).to(xf.dtype)
-        self._qpos.zero_()
-        self._qvel.zero_()
+        if not warm:
+            self._qpos.zero_()
+            self._qvel.zero_()
         wp = self._wp
-        if self.device.is_cuda and self._graph is None:
+        graph = self._graphs.get(steps)
+        if self.device.is_cuda and self.use_graph and graph is None:
+            q0, v0 = self._qpos.clone(), self._qvel.clone()
             with self._warp():
-                self._physics()  # load every module first (its result is overwritten below)
+                self._physics(steps)  # load every module first (its result is overwritten below)
             # capture on a side stream (not on torch's legacy default stream), then replay on the current one
             side = torch.cuda.Stream(self.tdev)
             side.wait_stream(torch.cuda.current_stream(self.tdev))
             with wp.ScopedStream(wp.stream_from_torch(side)), wp.ScopedCapture() as cap:
-                self._physics()
+                self._physics(steps)
             torch.cuda.current_stream(self.tdev).wait_stream(side)
-            self._graph = cap.graph
-            self._qpos.zero_()
-            self._qvel.zero_()
+            graph = self._graphs[steps] = cap.graph
+            self._qpos.copy_(q0)
+            self._qvel.copy_(v0)
         with self._warp():
-            if self._graph is not None:
-                wp.capture_launch(self._graph)
+            if graph is not None and self.use_graph:
+                wp.capture_launch(graph)
             else:
-                self._physics()
+                self._physics(steps)
 
-    def _physics(self) -> None:
+    def _physics(self, steps: int) -> None:
         mjw = self._mjw
-        for _ in range(self.settle_steps):
+        for _ in range(steps):
             mjw.step(self.m, self.d)
         mjw.kinematics(self.m, self.d)
         mjw.com_pos(self.m, self.d)
@@ -909,6 +921,36 @@ class KnifeStream:
             "gamma": gamma,
             "noise": noise,
         }
+
+    # ------------------------------------------------------------------------------------------- closed-loop use
+    def begin_episode(self) -> dict[str, torch.Tensor]:
+        """One knife and one scene per world for a closed-loop episode (:meth:`render_loads` then keeps them).
+
+        Draws from batch ``k`` of the seed like :meth:`next`; returns the geometry and scene columns.
+        """
+        self.gen.manual_seed(self.seed * (1 << 20) + self.k)
+        self.k += 1
+        geo = self._draw_geometry()
+        self._apply_geometry(geo)
+        self._qpos.zero_()
+        self._qvel.zero_()
+        self._episode_frames = 0
+        return {**geo, **self._draw_scene()}
+
+    def render_loads(self, force_m: torch.Tensor, warm_steps: int = 8) -> torch.Tensor:
+        """Frames ``(B, H, W, 3)`` uint8 on the device of the blade under tip forces ``force_m`` ``(B, 2)``.
+
+        Forces in N along the mount frame's ``x`` and ``z``; the episode's scene; through the sensor model. The
+        settle starts from the previous frame's equilibrium (``warm_steps`` steps; the first frame of an episode
+        takes the full ``settle_steps``). No host synchronization (capturable with ``use_graph = False``).
+        """
+        zero = torch.zeros_like(force_m[:, 0])
+        loads = {"fx_n": force_m[:, 0], "fz_n": force_m[:, 1], "moment_nm": zero}
+        first = getattr(self, "_episode_frames", 0) == 0
+        self._settle(loads, steps=None if first else warm_steps, warm=not first)
+        self._episode_frames = getattr(self, "_episode_frames", 0) + 1
+        self._render()
+        return self._sensor(self._rgb_t)[0]
 
     # ------------------------------------------------------------------------------------------- the stream
     def next(self, depth: bool = False) -> dict[str, Any]:

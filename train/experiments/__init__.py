@@ -126,3 +126,9 @@ def load(name: str) -> ModuleType:
 # (one line each; keep them in thesis order)
 register("eq6.18", "knife-inclination PI by pole placement: 7 % overshoot, 455 ms settling", "§6.3.1, Eq 6.18",
          "train.experiments.pi_design")  # fmt: skip
+register(
+    "fig6.20",
+    "knife inclination loop on a stepped surface, open vs closed loop",
+    "§6.3.3, Fig 6.19/6.20",
+    "train.experiments.plastering",
+)

@@ -1,0 +1,89 @@
+"""The plastering batch: per-world seeding, every mode end to end, the closed inner loop's dynamics."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import knife_net as kn
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _run(cell, seeds, seconds, **kw):
+    b = envs.PlasterBatch(cell, len(seeds), "cpu", seeds=torch.as_tensor(seeds), **kw)
+    return b, b.run(seconds)
+
+
+def test_world_of_a_batch_equals_a_single_world_run():
+    cell = envs.PlasterConfig(estimator="oracle", duration_s=0.6)
+    _, batch = _run(cell, [4, 5, 6], 0.6)
+    _, one = _run(cell, [5], 0.6)
+    for k in ("incl", "incl_est", "normal_n", "tip_s"):
+        np.testing.assert_allclose(batch["log"][k][:, 1].numpy(), one["log"][k][:, 0].numpy(), rtol=0, atol=1e-9,
+                                   err_msg=k)  # fmt: skip
+    other = batch["log"]["incl_est"][:, 0] - batch["log"]["incl_est"][:, 1]
+    assert float(other.abs().max()) > 1e-3, "different seeds must draw different estimator noise"
+
+
+@pytest.mark.parametrize(
+    "mode",
+    [
+        dict(estimator="truth"),
+        dict(estimator="oracle"),
+        dict(estimator="oracle", force_control=True),
+        dict(estimator="truth", open_loop=True, initial_error_deg=0.0),
+    ],  # fmt: skip
+    ids=["truth", "oracle", "oracle-force", "open-loop"],
+)
+def test_the_loop_runs_two_seconds_in_every_mode(mode):
+    cell = envs.PlasterConfig(duration_s=2.0, step_time_s=(50.0, 50.0), **mode)
+    b, r = _run(cell, [0, 1], 2.0)
+    incl = r["log"]["incl"].numpy()
+    assert np.isfinite(incl).all() and not bool(r["per_world"]["unstable"].any())
+    assert float(r["per_world"]["contact_losses"].max()) == 0
+    start = incl[0] - cell.inclination_deg
+    end = incl[-50:].mean(0) - cell.inclination_deg
+    if cell.open_loop:  # no step in these 2 s: the open loop stays where it started, on the reference
+        assert np.all(np.abs(end) < 1.0) and np.all(np.abs(start) < 1.0)
+    else:  # from 5° below the reference to within 1° of it
+        np.testing.assert_allclose(start, -cell.initial_error_deg, atol=0.3)
+        assert np.all(np.abs(end) < 1.0), end
+    if cell.force_control:
+        np.testing.assert_allclose(r["log"]["normal_n"].numpy()[-50:].mean(0), cell.target_force_n, rtol=0.1)
+
+
+def test_the_loop_runs_with_rendering_and_a_tiny_estimator():
+    """cnn mode: KnifeStream renders the blade under the contact load at 30 Hz, the estimator reads the frames."""
+    pre = kn.PreprocessParams(input_size=64)
+    net = kn.KnifeNet(kn.ModelConfig(width_mult=0.35, head=(16,), trainable="all")).eval()
+    ranges = kn.KnifeStream("target", batch=1, device="cpu").label_ranges()
+    est = kn.KnifeEstimator(net, pre, ranges, device="cpu")
+    cell = envs.PlasterConfig(estimator="cnn", duration_s=2.0, step_time_s=(50.0, 50.0))
+    stream = kn.KnifeStream("target", batch=1, device="cpu", seed=3)
+    b, r = _run(cell, [0], 2.0, estimator=est, stream=stream)
+    assert np.isfinite(r["log"]["incl"].numpy()).all()
+    frames = stream.render_loads(b._load_m())
+    assert frames.shape == (1, 84, 128, 3) and frames.dtype == torch.uint8 and int(frames.float().std()) > 5
+
+
+def test_the_rotational_preset_gives_the_thesis_inner_loop():
+    """``cfw plaster identify``: ω_n and ζ of the closed inner loop within ±20 % of Eq 6.18's 15.25 rad/s, 0.79."""
+    from train.experiments import plastering
+
+    r = plastering.identify(envs.PlasterConfig(), "cpu")
+    assert abs(r["omega_n"] / 15.25 - 1) <= 0.2 and abs(r["zeta"] / 0.79 - 1) <= 0.2, r
+    y, u = np.asarray(r["y"]), np.asarray(r["u"])
+    assert r["rms"] < 0.03 * np.abs(u).max(), "the second-order fit explains the response"
+    assert 0.5 < r["gain"] < 2.0 and np.abs(y[-20:].mean() - r["gain"] * u[-1]) < 0.05 * np.abs(u[-1])
+
+
+def test_bad_config_is_named():
+    with pytest.raises(ValueError, match="estimator"):
+        envs.PlasterConfig(estimator="magic").validate()
+    with pytest.raises(ValueError, match="latency_frames"):
+        dataclasses.replace(envs.PlasterConfig(), latency_frames=(2.0, 1.0)).validate()

@@ -1,0 +1,324 @@
+"""Thesis §6.3 (Fig 6.19/6.20, Eq 6.18): the knife inclination loop on a surface with a step — run, identify, design.
+
+``run`` simulates the cell (:class:`envs.PlasterBatch`) in each requested mode — the estimator in the loop
+(``cnn``), truth + noise + latency (``oracle``), the true shape (``truth``) and the open loop — over ``worlds`` seeded
+worlds, and compares the closed loop with the open loop at the step as Fig 6.19/6.20 do. ``identify`` steps the
+commanded rotation about the tip with the loop open and fits Eq 6.18's form to the tip tangent's response;
+``design`` places the PI's poles on the identified plant, with the estimate's mean latency as loop delay.
+
+Thesis numbers: ``G_Δα(s) = 1.63 / (0.0043 s² + 0.1036 s + 1)`` (ω_n 15.25 rad/s, ζ 0.79), the PI's 7 % overshoot
+and 455 ms settling, the reference 45°, the step at ≈ 12 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cfw_learn import Config, atomic_write_json, check
+
+from . import Result, Row
+
+log = logging.getLogger(__name__)
+
+THESIS_PLANT = {"gain": 1.63, "omega_n": 15.25, "zeta": 0.79}
+THESIS_PI = {"overshoot_pct": 7.0, "settling_s": 0.455}
+MODES = ("cnn", "oracle", "truth", "open_loop")
+BARS = {"overshoot_pct": 10.0, "settling_s": 0.8, "rms_err_deg": 1.0, "recovery_s": 1.0, "cnn_vs_truth_deg": 0.5}
+
+
+def _cell() -> Any:
+    import envs
+
+    return envs.PlasterConfig()
+
+
+@dataclasses.dataclass
+class PlasterRunConfig(Config):
+    """``cfw plaster run`` / ``cfw reproduce fig6.20``.
+
+    Attributes:
+        cell: the plastering cell and its loops (``envs.PlasterConfig``).
+        modes: modes to run (``cnn``, ``oracle``, ``truth``, ``open_loop``).
+        worlds: seeded worlds per mode (world ``i`` has seed ``seed + i``).
+        seed: first world's seed.
+        checkpoint: the estimator for ``cnn`` (``pretrained`` = the shipped one, or a checkpoint path).
+        graph: capture the 100 ms pattern as a CUDA graph (CUDA only).
+        quick: a 2 s smoke run of 2 worlds.
+    """
+
+    cell: Any = None
+    modes: tuple[str, ...] = MODES
+    worlds: int = 16
+    seed: int = 0
+    checkpoint: str = "pretrained"
+    graph: bool = True
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        import envs
+
+        if self.cell is None or isinstance(self.cell, dict):
+            self.cell = envs.PlasterConfig.from_dict(self.cell or {})
+
+    def validate(self) -> None:
+        """Check the modes and sizes."""
+        super().validate()
+        check(all(m in MODES for m in self.modes) and self.modes, "modes", self.modes, f"modes among {MODES}")
+        check(isinstance(self.worlds, int) and self.worlds >= 1, "worlds", self.worlds, "an int >= 1")
+        check(isinstance(self.seed, int) and self.seed >= 0, "seed", self.seed, "an int >= 0")
+
+
+CONFIG = PlasterRunConfig
+
+
+def _mode_cell(cell: Any, mode: str) -> Any:
+    if mode == "open_loop":  # the open loop cannot remove a start error: it starts on the reference (Fig 6.19)
+        return dataclasses.replace(cell, estimator="truth", open_loop=True, initial_error_deg=0.0)
+    return dataclasses.replace(cell, estimator=mode, open_loop=False)
+
+
+def _estimator(checkpoint: str, device: Any) -> Any:
+    import knife_net as kn
+
+    if checkpoint == "pretrained":
+        return kn.KnifeEstimator.pretrained(device=device)
+    return kn.KnifeEstimator.from_checkpoint(checkpoint, device=device)
+
+
+def simulate(cell: Any, worlds: int, seed: int, device: Any, checkpoint: str = "pretrained", graph: bool = True,
+             progress: Any = None) -> dict[str, Any]:  # fmt: skip
+    """One mode's run (the mode is in ``cell``): per-world metrics, summary, the 100 Hz log on the host."""
+    import envs
+
+    seeds = torch.arange(seed, seed + worlds)
+    est = _estimator(checkpoint, device) if cell.estimator == "cnn" else None
+    b = envs.PlasterBatch(cell, worlds, device, seeds=seeds, estimator=est)
+    if graph and b.device.is_cuda:
+        b.capture()
+    r = b.run(progress=progress)
+    return {"per_world": {k: v.cpu().numpy() for k, v in r["per_world"].items()}, "summary": r["summary"],
+            "log": {k: v.cpu().numpy() for k, v in r["log"].items()}, "step_s": r["step_s"].cpu().numpy()}  # fmt: skip
+
+
+def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
+    """Every mode, the Fig 6.19/6.20-style PNGs, the comparison rows (see the module docstring)."""
+    from tqdm.auto import tqdm
+
+    cell, worlds = cfg.cell, cfg.worlds
+    if cfg.quick:
+        cell = dataclasses.replace(cell, duration_s=2.0, step_time_s=(1.2, 1.2))
+        worlds = min(worlds, 2)
+    out: dict[str, Any] = {}
+    for mode in cfg.modes:
+        bar = lambda it, m=mode: tqdm(it, desc=f"plaster {m}", disable=ctx.json)  # noqa: E731
+        out[mode] = simulate(_mode_cell(cell, mode), worlds, cfg.seed, ctx.device, cfg.checkpoint, cfg.graph, bar)
+    metrics: dict[str, Any] = {m: out[m]["summary"] for m in out}
+    rows: list[Row] = []
+    closed = next((m for m in ("cnn", "oracle", "truth") if m in out), None)
+    if closed is not None:
+        s = out[closed]["summary"]
+        rows += [
+            Row(f"overshoot after a {cell.initial_error_deg:g}° start error ({closed})", s["overshoot_pct"]["mean"],
+                THESIS_PI["overshoot_pct"], "%", f"≤ {BARS['overshoot_pct']}", s["overshoot_pct"]["p95"] <= 10.0),
+            Row(f"settling into ±1° ({closed})", s["settling_s"]["mean"], THESIS_PI["settling_s"], "s",
+                f"≤ {BARS['settling_s']}", s["settling_s"]["p95"] <= BARS["settling_s"]),
+            Row(f"RMS inclination error, flat segments ({closed})", s["rms_err_deg"]["mean"], None, "°",
+                f"≤ {BARS['rms_err_deg']}", s["rms_err_deg"]["p95"] <= BARS["rms_err_deg"]),
+            Row(f"back inside ±1° after the step ({closed})", s["recovery_s"]["mean"], None, "s",
+                f"≤ {BARS['recovery_s']}", s["recovery_s"]["p95"] <= BARS["recovery_s"]),
+        ]  # fmt: skip
+        if "open_loop" in out:
+            po, pc = out["open_loop"]["summary"]["peak_err_deg"]["mean"], s["peak_err_deg"]["mean"]
+            rows.append(
+                Row(f"peak error at the step, {closed} / open loop", pc / po, None, "", "≤ 0.5", pc <= 0.5 * po)
+            )
+            held = out["open_loop"]["summary"]["rms_err_deg"]["mean"]
+            rows.append(Row("open-loop RMS error after the step (fails to hold)", held, None, "°", "> 1", held > 1.0))
+        ok_frac = 1.0 - float(
+            np.mean(out[closed]["per_world"]["unstable"] + (out[closed]["per_world"]["contact_losses"] > 0) > 0)
+        )
+        rows.append(Row(f"worlds without instability or contact loss ({closed})", 100 * ok_frac, None, "%", "≥ 99",
+                        ok_frac >= 0.99))  # fmt: skip
+        metrics["ok_fraction"] = ok_frac
+    if "cnn" in out and "truth" in out:
+        d = out["cnn"]["log"]["incl"] - out["truth"]["log"]["incl"]
+        v = float(np.sqrt(np.mean(d[200:] ** 2)))  # after the first 2 s
+        rows.append(Row("CNN in the loop vs truth feedback (RMS of the true inclination difference)", v, None, "°",
+                        f"≤ {BARS['cnn_vs_truth_deg']}", v <= BARS["cnn_vs_truth_deg"]))  # fmt: skip
+        metrics["cnn_vs_truth_deg"] = v
+    arts = [_plot(out, cell, ctx.out / "fig6_20_inclination.png"), _plot_tip(out, ctx.out / "fig6_20_tip.png")]
+    np.savez_compressed(ctx.out / "logs.npz", **{f"{m}_{k}": v for m in out for k, v in out[m]["log"].items()})
+    atomic_write_json(ctx.out / "per_world.json", {m: {k: v.tolist() for k, v in out[m]["per_world"].items()}
+                                                   for m in out})  # fmt: skip
+    if ctx.rerun is not None:
+        _rerun(out, ctx.rerun)
+    metrics["worlds"], metrics["modes"] = worlds, list(cfg.modes)
+    return Result(metrics, rows, [a.name for a in arts] + ["logs.npz", "per_world.json"])
+
+
+def _plot(out: dict, cell: Any, path: Path) -> Path:
+    from knife_net._train import _plt, _save_fig
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for mode, r in out.items():
+        lg = r["log"]["incl"]
+        t = np.arange(len(lg)) * 0.01
+        ax.plot(t, lg[:, 0], label=f"{mode} (world 0)", lw=1.2)
+    st = float(next(iter(out.values()))["step_s"][0])
+    ax.axvline(st, color="k", ls=":", lw=1, label="step reached")
+    ax.axhline(cell.inclination_deg, color="grey", lw=0.8)
+    ax.fill_between([0, t[-1]], cell.inclination_deg - 1, cell.inclination_deg + 1, color="grey", alpha=0.15)
+    ax.set(xlabel="time (s)", ylabel="true tip inclination (°)", title="knife inclination, open vs closed loop")
+    ax.legend(fontsize=8)
+    return _save_fig(fig, path)
+
+
+def _plot_tip(out: dict, path: Path) -> Path:
+    from knife_net._train import _plt, _save_fig
+
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for mode, r in out.items():
+        t = np.arange(len(r["log"]["tip_s"])) * 0.01
+        axes[0].plot(t, 1e3 * r["log"]["tip_n"][:, 0], label=mode, lw=1)
+        axes[1].plot(t, r["log"]["normal_n"][:, 0], label=mode, lw=1)
+    axes[0].set(ylabel="tip height over the surface plane (mm)")
+    axes[1].set(xlabel="time (s)", ylabel="normal force (N)")
+    axes[0].legend(fontsize=8)
+    return _save_fig(fig, path)
+
+
+def _rerun(out: dict, path: Path) -> None:
+    from cfw_learn import viz
+
+    rr = viz.rerun_module()
+    if rr is None:
+        log.warning("rerun is not installed: no recording")
+        return
+    rec = rr.RecordingStream("cfw_plaster")
+    for mode, r in out.items():
+        lg = r["log"]
+        for i in range(len(lg["incl"])):
+            rec.set_time("t", duration=i * 0.01)
+            rec.log(f"{mode}/inclination/true", rr.Scalars(float(lg["incl"][i, 0])))
+            rec.log(f"{mode}/inclination/estimate", rr.Scalars(float(lg["incl_est"][i, 0])))
+            rec.log(f"{mode}/force", rr.Scalars(float(lg["normal_n"][i, 0])))
+    rec.save(str(path))
+
+
+def identify(cell: Any, device: Any, step_deg: float = 2.0, seconds: float = 2.5) -> dict[str, Any]:
+    """Step the commanded rotation about the tip (loop open, true shape) and fit ``K / (a2 s² + a1 s + 1)``.
+
+    Input: the rotation of the commanded mount pose about the tip (Eq 6.16) by ``step_deg`` at 0.5 s; output: the
+    tip tangent's rotation about the inclination axis, which is minus the change of the true inclination (a
+    rotation about ``x_K = −y_M`` turns the blade away from the surface). A flat stretch (the surface step is
+    moved past the end).
+    """
+    import envs
+    from controllers import identify_second_order, knife_tip_transform, rotate_about_tip
+
+    c = dataclasses.replace(cell, estimator="truth", open_loop=True, initial_error_deg=0.0, step_time_s=(1e3, 1e3))
+    b = envs.PlasterBatch(c, 1, device)
+    n_pat = round(seconds / 0.1)
+    b.start_log(10 * n_pat)
+    step = math.radians(step_deg)
+    for k in range(n_pat):
+        if k == 5:
+            T_MK = knife_tip_transform(b.shape_est, b.L_mm)
+            new = rotate_about_tip(b.mount_pose(b.X_d) @ T_MK, T_MK, torch.full((1,), step, **b.tk))
+            b.X_d[:, :3, :3] = new[:, :3, :3] @ b.R_tcp_M.T
+            b.X_d[:, :3, 3] = new[:, :3, 3]
+        b.pattern()
+    incl = b.log["incl"][:, 0].cpu().numpy()
+    y = -np.radians(incl - incl[:50].mean())
+    t = np.arange(len(y)) * 0.01
+    u = np.where(t >= 0.5 - 1e-9, step, 0.0)
+    fit = identify_second_order(t, u, y, dead_time=True)
+    return {"gain": fit.gain, "omega_n": fit.omega_n, "zeta": fit.zeta, "dead_time_s": fit.dead_time,
+            "rms": fit.rms, "thesis": THESIS_PLANT, "t": t.tolist(), "u": u.tolist(), "y": y.tolist()}  # fmt: skip
+
+
+def design(plant: dict[str, float], cell: Any, overshoot: float = 0.05, settling: float = 0.455,
+           band: float = 0.1) -> dict[str, Any]:  # fmt: skip
+    """PI for an identified plant, the estimate's mean latency (outer ticks) included as loop delay.
+
+    Pole placement on the continuous plant (:func:`controllers.design_inclination_pi`) gives the start; with a
+    delay of several ticks its discrete loop misses the targets, so the gains are then refined on the simulated
+    discrete loop with the delay (:func:`controllers.pi_step_response`): the fastest settling into ``band`` whose
+    overshoot stays within ``overshoot``.
+    """
+    from scipy.optimize import minimize
+
+    from controllers import SecondOrderPlant, design_inclination_pi, pi_step_response, step_info
+
+    p = SecondOrderPlant.from_omega_zeta(plant["gain"], plant["omega_n"], plant["zeta"])
+    lat = 0.5 * sum(cell.latency_frames) * 100.0 / cell.camera_rate_hz
+    delay = round(lat + plant.get("dead_time_s", 0.0) / 0.01)
+    d0 = design_inclination_pi(p, overshoot=overshoot, settling=settling, band=band, T=0.01, delay_ticks=delay)
+
+    def metrics(kp: float, ki: float) -> tuple[float, float]:
+        t, y = pi_step_response(p, kp, ki, 4.0, T=0.01, delay_ticks=delay)
+        info = step_info(t, y, final=1.0, band=band)
+        return float(info.overshoot), float(info.settling_time)
+
+    def cost(x: np.ndarray) -> float:
+        kp, ki = float(x[0]), float(np.exp(x[1]))
+        if kp < 0:
+            return 1e3 - kp
+        ov, st = metrics(kp, ki)
+        if not np.isfinite(st):
+            return 1e3
+        return kp + 0.1 * ki + 50.0 * max(0.0, ov - overshoot) + 10.0 * max(0.0, st - settling)
+
+    x0 = np.array([max(d0.kp, 0.05), math.log(max(d0.ki, 1e-3))])
+    best = min((minimize(cost, x0 + dx, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-5, "maxiter": 400})
+                for dx in (np.zeros(2), np.array([0.2, 0.0]), np.array([0.0, -0.5]))), key=lambda r: r.fun)  # fmt: skip
+    kp, ki = float(best.x[0]), float(np.exp(best.x[1]))
+    ov, st = metrics(kp, ki)
+    return {"kp": kp, "ki": ki, "discrete_overshoot": ov, "discrete_settling_time": st, "delay_ticks": delay,
+            "band": band, "pole_placement": {"kp": d0.kp, "ki": d0.ki, "discrete_overshoot": d0.discrete_overshoot,
+                                             "discrete_settling_time": d0.discrete_settling_time}}  # fmt: skip
+
+
+def bench(device: Any, modes: tuple[str, ...], worlds: tuple[int, ...], seconds: float = 1.0,
+          checkpoint: str = "pretrained", graph: bool = True) -> list[dict[str, Any]]:  # fmt: skip
+    """Simulated world-seconds per wall second of each (mode, worlds), after a warm-up pattern, in one process."""
+    import time
+
+    import envs
+
+    rows = []
+    cell = envs.PlasterConfig()
+    for mode in modes:
+        est = _estimator(checkpoint, device) if mode == "cnn" else None
+        for B in worlds:
+            b = envs.PlasterBatch(_mode_cell(cell, mode), B, device, estimator=est)
+            captured = b.capture() if graph else False
+            dev = b.device.torch
+
+            def sync(dev=dev) -> None:
+                if dev.type == "cuda":
+                    torch.cuda.synchronize(dev)
+
+            b.start_log(10 * round(seconds / 0.1) + 10)
+            b.step_pattern()
+            sync()
+            t0 = time.perf_counter()
+            n = round(seconds / 0.1)
+            for _ in range(n):
+                b.step_pattern()
+            sync()
+            wall = time.perf_counter() - t0
+            sim = n * 0.1
+            rows.append({"mode": mode, "worlds": B, "graph": captured, "sim_s": sim, "wall_s": wall,
+                         "world_s_per_s": B * sim / wall, "real_time_factor": sim / wall})  # fmt: skip
+            log.info("plaster bench %s", rows[-1])
+    return rows

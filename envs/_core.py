@@ -47,6 +47,7 @@ OBS_NAMES = (
 _C_KE, _C_FT, _C_PROFILE, _C_NOISE = 1, 2, 3, 1 << 20  # RNG counter offsets per episode
 _STATE_FIELDS = ("q", "u", "qd", "T_base_tcp", "twist", "F_net", "F_ctrl", "has_prev", "fault", "limited")
 _OBS_CLIP = 10.0
+_OBS_LOG_KE = (3.0, 7.0)  # log10 K_e observed as 2 (log10 K_e - 3) / 4 - 1: 1e3 -> -1, 1e5 -> 0, 1e7 -> +1 N/m
 _SETTLE_BAND = 0.02
 
 
@@ -150,13 +151,17 @@ class ContactBatch:
         self.seed(torch.arange(B, device=dev))
 
     # -- seeding / pinning ----------------------------------------------------------------------------
-    def seed(self, seeds) -> None:
-        """Set the RNG seed of every world ``(B,)``; the next reset starts episode 0 of each stream."""
+    def seed(self, seeds, mask: torch.Tensor | None = None) -> None:
+        """Set the RNG seed of every world ``(B,)``, or of the worlds in ``mask``; their next reset starts episode 0."""
         s = torch.as_tensor(seeds, dtype=torch.int64, device=self.device.torch).reshape(-1)
         if s.numel() != self.B:
             raise ValueError(f"seeds has {s.numel()} entries: expected one per world ({self.B})")
-        self.seed_t.copy_(s)
-        self.episode.fill_(-1)
+        if mask is None:
+            self.seed_t.copy_(s)
+            self.episode.fill_(-1)
+        else:
+            self.seed_t.copy_(torch.where(mask, s, self.seed_t))
+            self.episode.masked_fill_(mask, -1)
 
     def pin(self, env_stiffness=None, log_params=None) -> None:
         """Fix per-world environment stiffness ``(B,)`` (N/m) and/or parameters ``(B, 5)`` (log10) for tuning.
@@ -179,15 +184,29 @@ class ContactBatch:
                 raise ValueError(f"log_params has {self.pinned_params.shape[0]} rows: expected {self.B}")
 
     # -- reset ----------------------------------------------------------------------------------------
-    def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Start a new episode in the worlds of ``mask`` (all by default); returns the observation ``(B, obs)``."""
+    def reset(
+        self,
+        mask: torch.Tensor | None = None,
+        env_stiffness: torch.Tensor | None = None,
+        target_force: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Start a new episode in the worlds of ``mask`` (all by default); returns the observation ``(B, obs)``.
+
+        ``env_stiffness`` (N/m) / ``target_force`` (N), ``(B,)`` each, replace this episode's draws (and a pin)
+        in the worlds of ``mask`` (``reset(options=...)`` of the envs, which validate them); the other draws of
+        the world's stream are unchanged.
+        """
         cfg, B = self.cfg, self.B
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=self.device.torch)
         self.episode += mask.long()
         self.key.copy_(torch.where(mask, _rng.episode_key(self.seed_t, self.episode), self.key))
         u = _rng.uniform_k(self.key, _C_KE)
-        if self.pinned_stiffness is None:
+        if env_stiffness is not None:
+            self.env_stiffness.copy_(torch.where(mask, env_stiffness.to(**self.tk), self.env_stiffness))
+            ids = torch.nonzero(mask)[:, 0]
+            self.plant.configure(self.env_stiffness[ids], ids)
+        elif self.pinned_stiffness is None:
             n = self.plant.levels.numel()
             idx = (u * n).long().clamp_max(n - 1)
             self.plant.configure_levels(idx, mask)
@@ -201,6 +220,8 @@ class ContactBatch:
             self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
         flo, fhi = cfg.target_force
         F_t = flo + (fhi - flo) * _rng.uniform_k(self.key, _C_FT)
+        if target_force is not None:
+            F_t = target_force.to(**self.tk)
         self.F_target.copy_(torch.where(mask, F_t, self.F_target))
         if cfg.profile == "random":
             prof = (_rng.uniform_k(self.key, _C_PROFILE) * 3).long().clamp_max(2)
@@ -440,8 +461,8 @@ class ContactBatch:
         tk = self.t.to(torch.float64) * cfg.cycle
         F_d = self.force_reference(tk)
         Fm = self.plant.normal_measurement(self.F_meas)
-        lo, hi = (math.log10(v) for v in cfg.environment.stiffness)
-        if cfg.observe_stiffness and hi > lo:
+        if cfg.observe_stiffness:  # a fixed scale: the same value means the same stiffness in every config
+            lo, hi = _OBS_LOG_KE
             ke = 2.0 * (torch.log10(self.env_stiffness) - lo) / (hi - lo) - 1.0
         else:
             ke = torch.zeros_like(Fm)

@@ -282,12 +282,13 @@ class ContactEnvConfig(Config):
         force_substitution: Remove the spring co-linear with ``F_d`` (§3.2.1).
         mapping: Controller mapping (``"fd"`` or ``"jacobian"``).
         integrator: Controller integrator (``"semi_implicit_euler"`` or ``"rk4"``).
-        observe_stiffness: Put ``log10 K_e`` (normalized) into the observation (a known material).
+        observe_stiffness: Put ``log10 K_e`` into the observation (a known material), on a fixed scale:
+            ``(log10 K_e − 5) / 2`` (1e3 → −1, 1e7 → +1 N/m) whatever ``environment.stiffness`` is.
         invalid_action: ``"raise"`` (``ValueError`` on NaN/inf actions) or ``"clip"`` (NaN → the range centre,
             ±inf → the bounds; counted in ``info["invalid_action"]``). Finite actions are always clipped to
             ``[-1, 1]``.
-        autoreset_mode: Vector env: ``"same_step"`` (final obs in ``info``) or ``"next_step"`` (gymnasium's
-            default).
+        autoreset_mode: Vector env: ``"next_step"`` (gymnasium's default, which its ``NormalizeObservation``
+            requires) or ``"same_step"`` (final obs in ``info``; the SB3 adapter's).
         sensor: F/T sensor model.
         servo: Joint-servo lag (analytic plant).
         environment: Environment stiffness range and its mass/damping.
@@ -315,7 +316,7 @@ class ContactEnvConfig(Config):
     schedule: tuple[tuple[float, ...], ...] = ()
     residual_scale: float = 0.25
     invalid_action: str = "raise"
-    autoreset_mode: str = "same_step"
+    autoreset_mode: str = "next_step"
     sensor: SensorConfig = field(default_factory=SensorConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)

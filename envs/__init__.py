@@ -5,9 +5,10 @@ Public API (see docs/ENVS.md):
 * :class:`ContactImpedanceEnv` — ``cfw/ContactImpedance-v0`` (registered with gymnasium on import):
   press the tool against an environment of 1e3–1e7 N/m, reach and hold a desired force while following a
   path; the action sets the normal-axis impedance (stiffness, damping ratio, virtual mass, PD gains).
-* :class:`ContactImpedanceVectorEnv` — the same task for ``num_envs`` worlds as one batch of torch
-  tensors on the device (``gymnasium.vector.VectorEnv``, explicit autoreset mode).
-* :class:`SB3VecEnv` — stable-baselines3 adapter (one device→host copy per step).
+* :class:`ContactImpedanceVectorEnv` — the same task for ``num_envs`` worlds as one batch on the device
+  (``gymnasium.vector.VectorEnv``, explicit autoreset mode); NumPy outputs (default) or torch tensors.
+* :class:`SB3VecEnv` — stable-baselines3 adapter (one device→host copy per step); stable-baselines3 is
+  imported only when it is first used (``import envs`` does not import it).
 * :class:`ContactEnvConfig` and its parts; :data:`PARAM_NAMES`, :data:`OBS_NAMES`.
 * Tuning: :func:`tune_impedance` (grid + CEM over thousands of worlds), :func:`stability_map`,
   :func:`evaluate_params`; the loop model :func:`sampled_kf_max` / :func:`stable_intervals` (root locus of
@@ -34,7 +35,6 @@ from ._core import OBS_NAMES, ContactBatch
 from ._demo import demo_step
 from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_max, stable_intervals
 from ._params import ImpedanceSpace
-from ._sb3 import SB3VecEnv
 from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
 from ._vector import ContactImpedanceVectorEnv
 
@@ -45,8 +45,17 @@ if ENV_ID not in _gym.registry:
         id=ENV_ID,
         entry_point="envs._contact_env:ContactImpedanceEnv",
         vector_entry_point="envs._vector:ContactImpedanceVectorEnv",
-        max_episode_steps=None,
+        max_episode_steps=ContactEnvConfig().max_steps,  # the default 1 s episode; the env also truncates itself
     )
+
+
+def __getattr__(name: str):
+    """``envs.SB3VecEnv`` on first use: the adapter (and stable-baselines3) is imported only then."""
+    if name == "SB3VecEnv":
+        from ._sb3 import SB3VecEnv
+
+        return SB3VecEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = [

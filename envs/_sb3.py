@@ -1,11 +1,10 @@
-"""stable-baselines3 ``VecEnv`` adapter of the batched contact env.
+"""stable-baselines3 ``VecEnv`` adapter of the batched contact env (the only module that imports SB3).
 
-SB3 wants numpy arrays and a list of info dicts with same-step autoreset. The adapter runs the vector env
-in ``same_step`` mode on its device and, per step, packs observation, reward, flags and the terminal
-observation into **one** device tensor that is copied to the host once. Done worlds get
-``info["terminal_observation"]``, ``info["TimeLimit.truncated"]`` (truncated and not terminated, as SB3's
-``TimeLimit`` handling expects) and ``info["episode"] = {"r", "l", "t"}`` (so SB3 logs episode returns
-without a ``VecMonitor``).
+SB3 wants NumPy arrays and a list of info dicts with same-step autoreset. The adapter runs the vector env in
+``same_step`` mode with NumPy output (one device→host copy per step, plus the final observation and episode
+metrics on steps where worlds end). Done worlds get ``info["terminal_observation"]``,
+``info["TimeLimit.truncated"]`` (truncated and not terminated, as SB3's ``TimeLimit`` handling expects) and
+``info["episode"] = {"r", "l", "t"}`` (so SB3 logs episode returns without a ``VecMonitor``).
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ import time
 from typing import Any
 
 import numpy as np
-import torch
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from cfw_learn import Device
@@ -34,6 +32,8 @@ class SB3VecEnv(VecEnv):
         config: Env config (its ``autoreset_mode`` is forced to ``same_step``).
         device: Where the worlds run (``cpu`` or ``cuda``); the policy may live elsewhere.
         seed: Seed of the first reset (world ``i`` gets ``seed + i``); ``None`` draws one.
+        torch_threads: See :class:`~envs.ContactImpedanceVectorEnv` (default 1 on the CPU; ``None`` keeps
+            torch's setting).
         **overrides: Top-level config fields to replace.
     """
 
@@ -43,15 +43,15 @@ class SB3VecEnv(VecEnv):
         config: ContactEnvConfig | None = None,
         device: str | Device | None = "cpu",
         seed: int | None = None,
+        torch_threads: int | None = 1,
         **overrides: Any,
     ):
         cfg = dataclasses.replace(config or ContactEnvConfig(), **overrides, autoreset_mode="same_step")
-        self.venv = ContactImpedanceVectorEnv(num_envs, cfg, device)
+        self.venv = ContactImpedanceVectorEnv(num_envs, cfg, device, output="numpy", torch_threads=torch_threads)
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._first_seed = seed
-        self._actions: torch.Tensor | None = None
+        self._actions: np.ndarray | None = None
         self._t0 = time.time()
-        self.n_obs = self.observation_space.shape[0]
 
     # -- VecEnv API -------------------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
@@ -61,42 +61,27 @@ class SB3VecEnv(VecEnv):
         obs, _ = self.venv.reset(seed=seed)
         self._reset_seeds()
         self._reset_options()
-        return obs.cpu().numpy()
+        return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        """Store the actions ``(B, 5)`` (moved to the env device once)."""
-        self._actions = torch.as_tensor(np.asarray(actions), device=self.venv.device.torch)
+        """Store the actions ``(B, 5)``."""
+        self._actions = np.asarray(actions)
 
     def step_wait(self):
-        """Step; returns ``(obs, rewards, dones, infos)`` with one device→host copy."""
-        b = self.venv.batch
+        """Step; returns ``(obs, rewards, dones, infos)``."""
         obs, rew, term, trunc, infos = self.venv.step(self._actions)
-        final = infos.get("final_obs", obs)
-        fi = infos.get("final_info")
-        ret = fi["return"] if fi is not None else b.ret
-        length = fi["steps"] if fi is not None else b.t
-        packed = torch.cat(
-            [
-                obs,
-                final,
-                torch.stack([rew, term.float(), trunc.float(), ret.float(), length.float()], -1),
-            ],
-            -1,
-        ).cpu()
-        arr = packed.numpy()
-        n = self.n_obs
-        o, fo, tail = arr[:, :n], arr[:, n : 2 * n], arr[:, 2 * n :]
-        term_h, trunc_h = tail[:, 1] > 0.5, tail[:, 2] > 0.5
-        dones = term_h | trunc_h
+        dones = term | trunc
         infos_list: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        elapsed = round(time.time() - self._t0, 6)
-        for i in np.nonzero(dones)[0]:
-            infos_list[i] = {
-                "terminal_observation": fo[i].copy(),
-                "TimeLimit.truncated": bool(trunc_h[i] and not term_h[i]),
-                "episode": {"r": float(tail[i, 3]), "l": int(tail[i, 4]), "t": elapsed},
-            }
-        return o.copy(), tail[:, 0].copy(), dones, infos_list
+        if dones.any():
+            final, fi = infos["final_obs"], infos["final_info"]
+            elapsed = round(time.time() - self._t0, 6)
+            for i in np.flatnonzero(dones):
+                infos_list[i] = {
+                    "terminal_observation": final[i].copy(),
+                    "TimeLimit.truncated": bool(trunc[i] and not term[i]),
+                    "episode": {"r": float(fi["return"][i]), "l": int(fi["steps"][i]), "t": elapsed},
+                }
+        return obs, rew, dones, infos_list
 
     def close(self) -> None:
         """Close the vector env."""

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cfw_learn import Config, atomic_write_json, atomic_write_text, check
-from envs import PARAM_NAMES, ContactEnvConfig, SB3VecEnv
+from envs import PARAM_NAMES, ContactEnvConfig
 
 from ._command import RunContext, command
 
@@ -169,6 +169,8 @@ def _table(ev: dict) -> str:
 def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
     """Train (or load) the policy and optionally evaluate it; returns the metrics."""
     from stable_baselines3 import PPO
+
+    from envs import SB3VecEnv
 
     cfg = cfg.resolved()
     out: dict = {}

@@ -33,23 +33,29 @@ def test_check_env_passes(mode):
 def test_registered_vector_entry_point():
     v = gym.make_vec(envs.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point")
     obs, _ = v.reset(seed=0)
-    assert tuple(obs.shape) == (2, len(envs.OBS_NAMES))
-    assert v.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    assert isinstance(obs, np.ndarray) and obs.shape == (2, len(envs.OBS_NAMES))
+    assert v.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP  # gymnasium's default
 
 
-def _compare_vector_and_singles(autoreset: str, steps: int = 130, B: int = 3):
+def _np(x):
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _compare_vector_and_singles(autoreset: str, output: str, steps: int = 130, B: int = 3):
     cfg = _short(action_mode="variable", profile="random", autoreset_mode=autoreset)
-    v = ContactImpedanceVectorEnv(B, cfg)
+    v = ContactImpedanceVectorEnv(B, cfg, output=output)
     singles = [ContactImpedanceEnv(cfg) for _ in range(B)]
     obs, _ = v.reset(seed=11)
     ref = np.stack([s.reset(seed=11 + i)[0] for i, s in enumerate(singles)])
-    np.testing.assert_allclose(obs.numpy(), ref, rtol=0, atol=1e-6, err_msg="reset observations")
+    np.testing.assert_allclose(_np(obs), ref, rtol=0, atol=1e-6, err_msg="reset observations")
     rng = np.random.default_rng(0)
     pending = [False] * B
     n_done = 0
     for k in range(steps):
         a = rng.uniform(-1, 1, (B, 5)).astype(np.float32)
-        o, r, te, tr, info = v.step(torch.as_tensor(a))
+        o, r, te, tr, info = v.step(torch.as_tensor(a) if output == "torch" else a)
+        assert all(isinstance(x, torch.Tensor if output == "torch" else np.ndarray) for x in (o, r, te, tr))
+        o, r, te, tr = _np(o), _np(r), _np(te), _np(tr)
         for i, s in enumerate(singles):
             if autoreset == "next_step" and pending[i]:
                 so, sr, ste, st_ = s.reset()[0], 0.0, False, False
@@ -57,20 +63,20 @@ def _compare_vector_and_singles(autoreset: str, steps: int = 130, B: int = 3):
                 so, sr, ste, st_, _ = s.step(a[i])
             done = ste or st_
             if done and autoreset == "same_step":
-                np.testing.assert_allclose(info["final_obs"][i].numpy(), so, atol=1e-6, err_msg=f"final obs {k},{i}")
+                np.testing.assert_allclose(_np(info["final_obs"])[i], so, atol=1e-6, err_msg=f"final obs {k},{i}")
                 assert bool(info["_final_obs"][i])
                 so = s.reset()[0]
             pending[i] = done
             n_done += done
-            np.testing.assert_allclose(o[i].numpy(), so, rtol=0, atol=1e-5, err_msg=f"obs step {k} world {i}")
+            np.testing.assert_allclose(o[i], so, rtol=0, atol=1e-5, err_msg=f"obs step {k} world {i}")
             np.testing.assert_allclose(float(r[i]), sr, rtol=1e-5, atol=1e-5, err_msg=f"reward step {k} world {i}")
             assert bool(te[i]) == ste and bool(tr[i]) == st_, (k, i)
     return n_done
 
 
-@pytest.mark.parametrize("autoreset", ["same_step", "next_step"])
-def test_vector_env_equals_single_envs(autoreset):
-    n_done = _compare_vector_and_singles(autoreset)
+@pytest.mark.parametrize("autoreset, output", [("same_step", "torch"), ("next_step", "numpy")])
+def test_vector_env_equals_single_envs(autoreset, output):
+    n_done = _compare_vector_and_singles(autoreset, output)
     assert n_done >= 6  # autoresets were exercised (time limit every 50 cycles, plus instabilities)
 
 
@@ -79,7 +85,7 @@ def test_vector_env_returns_device_tensors_and_is_reproducible():
     a = torch.full((4, 5), 0.3)
     runs = []
     for seed in (5, 5, 6):
-        v = ContactImpedanceVectorEnv(4, cfg)
+        v = ContactImpedanceVectorEnv(4, cfg, output="torch")
         obs, _ = v.reset(seed=seed)
         assert isinstance(obs, torch.Tensor) and obs.device.type == "cpu"
         K = v.metrics()["env_stiffness"].clone()
@@ -244,7 +250,7 @@ def test_vector_env_on_device_matches_cpu(device):
     cfg = _short(action_mode="variable", invalid_action="clip")
     runs = []
     for dev in (device, "cpu"):
-        v = ContactImpedanceVectorEnv(4, cfg, dev)
+        v = ContactImpedanceVectorEnv(4, cfg, dev, output="torch")
         obs, _ = v.reset(seed=21)
         a = torch.linspace(-0.5, 0.5, 20).reshape(4, 5)
         for _ in range(30):

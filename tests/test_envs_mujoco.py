@@ -49,7 +49,7 @@ def test_contact_wrench_equals_wrist_ft_sensor_at_rest():
 def test_mujoco_env_api_and_per_world_stiffness():
     env = ContactImpedanceEnv(_cfg(episode_seconds=0.04))
     check_env(env, skip_render_check=True)
-    v = ContactImpedanceVectorEnv(2, _cfg(episode_seconds=0.2))
+    v = ContactImpedanceVectorEnv(2, _cfg(episode_seconds=0.2), output="torch")
     v.reset(seed=0)
     v.batch.pin(env_stiffness=[3e3, 3e4], log_params=np.log10([[3e4, 2.0, 20.0, 1.0, 1e-6]] * 2))
     v.reset(seed=0)

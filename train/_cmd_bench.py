@@ -76,7 +76,7 @@ def _sync(dev) -> None:
 
 
 def _time_vector(cfg: ContactEnvConfig, B: int, steps: int, warmup: int, dev, graph: bool) -> dict:
-    v = ContactImpedanceVectorEnv(B, cfg, dev)
+    v = ContactImpedanceVectorEnv(B, cfg, dev, output="torch", torch_threads=None)  # the device path, threads as set
     v.reset(seed=0)
     a = torch.full((B, 5), 0.1, device=dev.torch)
     use_graph = graph and v.batch.capture()
@@ -96,7 +96,7 @@ def _time_vector(cfg: ContactEnvConfig, B: int, steps: int, warmup: int, dev, gr
 
 
 def _time_loop(cfg: ContactEnvConfig, n: int, steps: int, warmup: int) -> dict:
-    envs_ = [ContactImpedanceEnv(cfg) for _ in range(n)]
+    envs_ = [ContactImpedanceEnv(cfg, torch_threads=None) for _ in range(n)]
     for i, e in enumerate(envs_):
         e.reset(seed=i)
     a = np.full(5, 0.1, np.float32)

@@ -286,6 +286,13 @@ def test_vector_reset_options_per_world_and_partial_reset():
     np.testing.assert_array_equal(obs2[~mask], obs[~mask])  # untouched worlds keep their episode
     np.testing.assert_array_equal(obs2[mask, 5], 0.0)  # reset worlds start at t = 0
     np.testing.assert_array_equal(v.batch.t.numpy(), np.where(mask, 0, 5))
+    # a seed with a mask re-seeds only the masked worlds: world i starts episode 0 of seed 10 + i
+    before = v.batch.seed_t.numpy().copy()
+    _, info3 = v.reset(seed=10, options={"reset_mask": mask})
+    np.testing.assert_array_equal(v.batch.seed_t.numpy(), np.where(mask, 10 + np.arange(B), before))
+    for i in np.flatnonzero(mask):
+        _, ref = ContactImpedanceEnv(_short()).reset(seed=10 + int(i))
+        assert info3["env_stiffness"][i] == ref["env_stiffness"], i
 
 
 @pytest.mark.parametrize(

@@ -1,8 +1,8 @@
 """stable-baselines3 ``VecEnv`` adapter of the batched contact env (the only module that imports SB3).
 
 SB3 wants NumPy arrays and a list of info dicts with same-step autoreset. The adapter runs the vector env in
-``same_step`` mode with NumPy output (one device→host copy per step, plus the final observation and episode
-metrics on steps where worlds end). Done worlds get ``info["terminal_observation"]``,
+``same_step`` mode with NumPy output (one device→host copy per step, the final observations and episode
+metrics included). Done worlds get ``info["terminal_observation"]``,
 ``info["TimeLimit.truncated"]`` (truncated and not terminated, as SB3's ``TimeLimit`` handling expects) and
 ``info["episode"] = {"r", "l", "t"}`` (so SB3 logs episode returns without a ``VecMonitor``).
 """

@@ -4,8 +4,7 @@ Two output modes (``output=``):
 
 * ``"numpy"`` (default, what gymnasium's vector wrappers expect): observations ``(B, 12)`` float32,
   rewards ``(B,)`` float32, terminations/truncations ``(B,)`` bool and every info value as NumPy arrays on
-  the host, in the NumPy spaces. One device→host copy of the step's outputs per step (plus copies of the
-  final observation and episode metrics on steps where a world ends in ``same_step`` mode).
+  the host, in the NumPy spaces, with one device→host copy per step (the infos included).
 * ``"torch"``: the same values as torch tensors on the env's device, with no host copy (GPU training loops).
 
 Actions may be a NumPy array or a torch tensor (any device) in both modes. Autoreset is explicit
@@ -174,11 +173,41 @@ def reset_overrides(options: dict | None, cfg: ContactEnvConfig, n: int, vector:
     return tuple(out)
 
 
-def _host(x):
-    """Tensors of a nested dict → NumPy (rare paths: infos at resets and episode ends)."""
-    if isinstance(x, dict):
-        return {k: _host(v) for k, v in x.items()}
-    return x.cpu().numpy() if isinstance(x, torch.Tensor) else x
+def _host(tree: dict) -> dict:
+    """The tensors ``(B, ...)`` of a nested dict as NumPy arrays of their dtypes, with one device→host copy."""
+    leaves: list[torch.Tensor] = []
+
+    def collect(x):
+        for v in x.values():
+            if isinstance(v, dict):
+                collect(v)
+            elif isinstance(v, torch.Tensor):
+                leaves.append(v)
+
+    collect(tree)
+    if not leaves:
+        return tree
+    B = leaves[0].shape[0]
+    flat = torch.cat([t.reshape(B, -1).double() for t in leaves], 1).cpu().numpy()  # float64 holds every value
+    parts, col = iter(leaves), 0
+
+    def rebuild(x):
+        nonlocal col
+        out = {}
+        for k, v in x.items():
+            if isinstance(v, dict):
+                out[k] = rebuild(v)
+            elif isinstance(v, torch.Tensor):
+                t = next(parts)
+                w = t[0].numel() if t.ndim > 1 else 1
+                dtype = torch.empty(0, dtype=t.dtype).numpy().dtype
+                out[k] = flat[:, col : col + w].reshape(t.shape).astype(dtype)
+                col += w
+            else:
+                out[k] = v
+        return out
+
+    return rebuild(tree)
 
 
 class ContactImpedanceVectorEnv(gymnasium.vector.VectorEnv):
@@ -277,7 +306,8 @@ class ContactImpedanceVectorEnv(gymnasium.vector.VectorEnv):
             "_target_force": done.clone(),
         }
         if self.output == "numpy":
-            return obs.cpu().numpy(), _host(infos)
+            h = _host({"obs": obs, "infos": infos})
+            return h["obs"], h["infos"]
         return obs, infos
 
     def step(self, actions):
@@ -287,11 +317,8 @@ class ContactImpedanceVectorEnv(gymnasium.vector.VectorEnv):
         obs, rew, term, trunc, infos = self._step(actions)
         if self.output == "torch":
             return obs, rew, term, trunc, infos
-        n = obs.shape[1]
-        packed = torch.cat([obs.double(), torch.stack([rew.double(), term.double(), trunc.double()], -1)], -1)
-        host = packed.cpu().numpy()  # the one device→host copy of the step
-        out = host[:, :n].astype(np.float32), host[:, n].astype(np.float32), host[:, n + 1] > 0.5
-        return *out, host[:, n + 2] > 0.5, _host(infos)
+        h = _host({"obs": obs, "rew": rew, "term": term, "trunc": trunc, "infos": infos})  # one copy
+        return h["obs"], h["rew"], h["term"], h["trunc"], h["infos"]
 
     def _step(self, actions):
         """The step on the device (torch tensors)."""

@@ -82,9 +82,14 @@ class PlasterConfig(Config):
         path_speed_mm_s: speed of the commanded tip along the surface.
         step_time_s: ``(lo, hi)`` of the per-world time at which the tip reaches the step (the thesis: ≈ 12 s).
         step_height_mm: height of the surface step toward the robot.
-        step_width_mm: the step rises over this length of path (a smoothstep; the blade rides up its edge).
+        step_width_mm: the step rises over this length of path (a smoothstep; the blade rides up its edge). At
+            the default speed 10 mm take 1 s, twice the loop's settling time; a 2 mm step (0.2 s) is faster than
+            the loop, whose peak error then stays close to the open loop's.
         press_mm: commanded depth of the undeformed tip below the surface at the start.
         target_force_n: normal force with ``force_control``.
+        force_kp: the PD's proportional gain on the translational net wrench with ``force_control`` (the blade
+            is a soft spring, ≈ 0.4 N/mm: at 1 the force loop's time constant, damping over blade stiffness, is
+            about 1.6 s).
         friction: kinetic friction coefficient at the tip.
         latency_frames: ``(lo, hi)`` per-world delay of an estimate behind its frame, in camera frames.
         camera_rate_hz: frame rate (30: frames at 0, 33, 67 ms of every 100 ms).
@@ -109,9 +114,10 @@ class PlasterConfig(Config):
     path_speed_mm_s: float = 10.0
     step_time_s: tuple[float, float] = (11.0, 13.0)
     step_height_mm: float = 2.0
-    step_width_mm: float = 2.0
+    step_width_mm: float = 10.0
     press_mm: float = 6.0
     target_force_n: float = 4.0
+    force_kp: float = 4.0
     friction: float = 0.3
     latency_frames: tuple[float, float] = (1.0, 2.0)
     camera_rate_hz: float = 30.0
@@ -133,7 +139,8 @@ class PlasterConfig(Config):
         super().validate()
         check(self.estimator in ESTIMATORS, "estimator", self.estimator, f"one of {ESTIMATORS}")
         check(self.camera_rate_hz == 30.0, "camera_rate_hz", self.camera_rate_hz, "30 (the 100 ms pattern)")
-        for k in ("duration_s", "path_speed_mm_s", "step_width_mm", "press_mm", "target_force_n", "servo_omega",
+        for k in ("duration_s", "path_speed_mm_s", "step_width_mm", "press_mm", "target_force_n", "force_kp",
+                  "servo_omega",
                   "servo_zeta", "stiffness", "damping", "mass", "rot_stiffness", "rot_damping", "rot_inertia",
                   "pt1_time_constant_s"):  # fmt: skip
             v = getattr(self, k)
@@ -198,6 +205,7 @@ class PlasterBatch:
             stiffness=(cfg.stiffness,) * 3 + (cfg.rot_stiffness,) * 3,
             damping=(cfg.damping,) * 3 + (cfg.rot_damping,) * 3,
             mass=cfg.mass, inertia=(cfg.rot_inertia,) * 3,
+            kp=((cfg.force_kp if cfg.force_control else 1.0),) * 3 + (1.0,) * 3,
         )  # fmt: skip
         ccfg = ComplianceConfig(cycle=0.004, on_bad_input="hold", gains=g, wrench_frame="base", gains_frame="tool")
         self.model = load_kr10("knife_mount")

@@ -6,6 +6,8 @@ a circular arc for synthetic clouds; the MuJoCo simulator's tip pose (``labels.c
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 
 import numpy as np
@@ -261,3 +263,28 @@ def test_bad_input_is_rejected_by_name(full_frames):
         labels_from_points(np.zeros((10, 2)), 100.0, 0.5)
     with pytest.raises(ValueError, match="needs T_mount_cam"):
         labels_from_points(pts, 100.0, 0.5, depth_quantum_mm=1.0)
+
+
+# ------------------------------------------------------------------------------------------------ cfw reproduce labels
+def test_cfw_reproduce_labels_quick(tmp_path, capsys):
+    """The registered experiment runs in its CI size; its numbers are those of its per-frame CSV."""
+    from train.cli import main
+
+    out = tmp_path / "labels"
+    assert main(["reproduce", "labels", "--quick", "--out", str(out), "--device", "cpu"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"] == "pass" and set(m["profiles"]) == {"target", "train"}
+    for profile, pm in m["profiles"].items():
+        with open(out / f"errors_{profile}.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == m["frames_per_profile"] == 16 and not any(r["refused"] for r in rows)
+        col = {k: np.array([float(r[k]) for r in rows]) for k in ("est_dphi_deg", "true_dphi_deg", "err_dphi_deg")}
+        err = np.stack([col["est_dphi_deg"] - col["true_dphi_deg"], col["err_dphi_deg"]], 1)
+        np.testing.assert_allclose(err[:, 0], err[:, 1], atol=1e-9, err_msg="CSV error column")
+        np.testing.assert_allclose(pm["stats"]["dphi_deg"]["mean"], err[:, 1].mean(), atol=1e-9)
+        np.testing.assert_allclose(pm["stats"]["dphi_deg"]["mae"], np.abs(err[:, 1]).mean(), atol=1e-9)
+        assert abs(pm["worst_bin_dphi_bias_deg"]) <= BIAS_BAR_DEG
+        assert pm["stats_thesis_cubic"]["dphi_deg"]["mae"] > pm["stats"]["dphi_deg"]["mae"]
+    assert (out / "label_error_vs_dphi.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| target: Δφ bias, worst 10° bin" in (out / "report.md").read_text()
+    assert "verdict: pass" in capsys.readouterr().out

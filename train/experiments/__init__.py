@@ -124,3 +124,5 @@ def load(name: str) -> ModuleType:
 
 # ---------------------------------------------------------------------------- the declared experiments
 # (one line each; keep them in thesis order)
+register("labels", "point-cloud labeller on dataset depth vs simulator truth: bias, MAE, p95 per label and Δφ bin",
+         "§6.3.2, label pipeline", "train.experiments.labels")  # fmt: skip

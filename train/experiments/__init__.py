@@ -132,3 +132,5 @@ register(
     "§6.3.3, Fig 6.19/6.20",
     "train.experiments.plastering",
 )
+register("labels", "point-cloud labeller on dataset depth vs simulator truth: bias, MAE, p95 per label and Δφ bin",
+         "§6.3.2, label pipeline", "train.experiments.labels")  # fmt: skip

@@ -36,6 +36,7 @@ from ._demo import demo_step
 from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_max, stable_intervals
 from ._params import ImpedanceSpace
 from ._plaster import PlasterBatch, PlasterConfig, episode_metrics
+from ._plaster_env import PlasteringEnv, PlasteringVectorEnv
 from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
 from ._vector import ContactImpedanceVectorEnv
 
@@ -47,6 +48,16 @@ if ENV_ID not in _gym.registry:
         entry_point="envs._contact_env:ContactImpedanceEnv",
         vector_entry_point="envs._vector:ContactImpedanceVectorEnv",
         max_episode_steps=ContactEnvConfig().max_steps,  # the default 1 s episode; the env also truncates itself
+    )
+
+PLASTER_ENV_ID = "cfw/Plastering-v0"
+
+if PLASTER_ENV_ID not in _gym.registry:
+    _gym.register(
+        id=PLASTER_ENV_ID,
+        entry_point="envs._plaster_env:PlasteringEnv",
+        vector_entry_point="envs._plaster_env:PlasteringVectorEnv",
+        max_episode_steps=200,
     )
 
 
@@ -61,6 +72,7 @@ def __getattr__(name: str):
 
 __all__ = [
     "ENV_ID",
+    "PLASTER_ENV_ID",
     "OBS_NAMES",
     "PARAM_NAMES",
     "ContactBatch",
@@ -75,6 +87,8 @@ __all__ = [
     "MujocoConfig",
     "PlasterBatch",
     "PlasterConfig",
+    "PlasteringEnv",
+    "PlasteringVectorEnv",
     "RewardConfig",
     "SB3VecEnv",
     "SensorConfig",

@@ -87,9 +87,11 @@ class PlasterConfig(Config):
             the loop, whose peak error then stays close to the open loop's.
         press_mm: commanded depth of the undeformed tip below the surface at the start.
         target_force_n: normal force with ``force_control``.
-        force_kp: the PD's proportional gain on the translational net wrench with ``force_control`` (the blade
-            is a soft spring, ≈ 0.4 N/mm: at 1 the force loop's time constant, damping over blade stiffness, is
-            about 1.6 s).
+        force_pi_scale: with ``force_control`` the inclination PI's gains are scaled by this. The force loop
+            moves the mount along the normal (no spring there), so a rotation about the tip no longer keeps the
+            tip put and the inner loop the PI was designed on changes; and the soft blade (≈ 0.4 N/mm) makes the
+            force loop slow (damping over blade stiffness ≈ 1.6 s). The documented results use force control off,
+            as the thesis's validation did.
         friction: kinetic friction coefficient at the tip.
         latency_frames: ``(lo, hi)`` per-world delay of an estimate behind its frame, in camera frames.
         camera_rate_hz: frame rate (30: frames at 0, 33, 67 ms of every 100 ms).
@@ -117,7 +119,7 @@ class PlasterConfig(Config):
     step_width_mm: float = 10.0
     press_mm: float = 6.0
     target_force_n: float = 4.0
-    force_kp: float = 4.0
+    force_pi_scale: float = 0.25
     friction: float = 0.3
     latency_frames: tuple[float, float] = (1.0, 2.0)
     camera_rate_hz: float = 30.0
@@ -139,7 +141,7 @@ class PlasterConfig(Config):
         super().validate()
         check(self.estimator in ESTIMATORS, "estimator", self.estimator, f"one of {ESTIMATORS}")
         check(self.camera_rate_hz == 30.0, "camera_rate_hz", self.camera_rate_hz, "30 (the 100 ms pattern)")
-        for k in ("duration_s", "path_speed_mm_s", "step_width_mm", "press_mm", "target_force_n", "force_kp",
+        for k in ("duration_s", "path_speed_mm_s", "step_width_mm", "press_mm", "target_force_n", "force_pi_scale",
                   "servo_omega",
                   "servo_zeta", "stiffness", "damping", "mass", "rot_stiffness", "rot_damping", "rot_inertia",
                   "pt1_time_constant_s"):  # fmt: skip
@@ -205,7 +207,6 @@ class PlasterBatch:
             stiffness=(cfg.stiffness,) * 3 + (cfg.rot_stiffness,) * 3,
             damping=(cfg.damping,) * 3 + (cfg.rot_damping,) * 3,
             mass=cfg.mass, inertia=(cfg.rot_inertia,) * 3,
-            kp=((cfg.force_kp if cfg.force_control else 1.0),) * 3 + (1.0,) * 3,
         )  # fmt: skip
         ccfg = ComplianceConfig(cycle=0.004, on_bad_input="hold", gains=g, wrench_frame="base", gains_frame="tool")
         self.model = load_kr10("knife_mount")
@@ -226,7 +227,8 @@ class PlasterBatch:
         self.axis = -self.y_M0  # x_K: the inclination axis
         L = self.L_mm * 1e-3
         self.p0 = self.O0 + L * self.x_M0 + cfg.press_mm * 1e-3 * self.n
-        self.z_desired = math.cos(ref) * self.t - math.sin(ref) * self.n
+        self.z_desired = torch.zeros(B, 3, **tk)
+        self.set_reference_residual(torch.zeros(B, **tk))
         # servos: one PT2 per joint, FOH over each cycle's four 1 kHz ticks
         lti = _pt2_lti(cfg.servo_omega, cfg.servo_zeta, 1e-3).to_torch(dev)
         self._Phi, self._G1, self._G2 = lti.Phi, lti.G1[:, 0], lti.G2[:, 0]
@@ -259,7 +261,8 @@ class PlasterBatch:
         self.key = _rng.episode_key(self.seed_t, torch.zeros_like(self.seed_t))
         self.latency_ticks = z(B)
         self.step_s = z(B)
-        self.pi = InclinationPI(cfg.kp, cfg.ki, n_worlds=B, dt=0.01, device=dev, dtype=torch.float64)
+        scale = cfg.force_pi_scale if cfg.force_control else 1.0
+        self.pi = InclinationPI(cfg.kp * scale, cfg.ki * scale, n_worlds=B, dt=0.01, device=dev, dtype=torch.float64)
         self.kalman = KalmanUpsampler(B, dt=0.01, device=dev, dtype=torch.float64)
         self.pt1 = PT1(cfg.pt1_time_constant_s, 0.01)
         self._ring = z(10, B, 3)  # estimates by the outer tick of their frame, for the per-world delay
@@ -272,6 +275,11 @@ class PlasterBatch:
         self.reset()
 
     # ------------------------------------------------------------------------------------------ set-up
+    def set_reference_residual(self, residual: torch.Tensor) -> None:
+        """Per-world offset (rad) ``(B,)`` of the inclination reference: the desired tip tangent, in place."""
+        ref = math.radians(self.cfg.inclination_deg) + residual.to(torch.float64)
+        self.z_desired.copy_(torch.cos(ref)[:, None] * self.t - torch.sin(ref)[:, None] * self.n)
+
     def _start_inclination(self, tip_angle: float) -> float:
         """Mount inclination whose deflected tip meets the surface at ``tip_angle`` (rad) at the start press."""
         th = tip_angle
@@ -323,7 +331,7 @@ class PlasterBatch:
         self.shape_est.copy_(self.shape_true)
         self._ring_has.fill_(False)
 
-    def _warm_up(self, patterns: int = 4) -> None:
+    def _warm_up(self, patterns: int | None = None) -> None:
         """Settle the compliant arm on the pressed blade, set the start error exactly, settle again (not logged).
 
         The arm yields to the contact wrench through its impedance, which changes the blade's deflection; after
@@ -331,11 +339,13 @@ class PlasterBatch:
         misses of ``inclination − initial_error``, then the arm settles once more. The clock then restarts at 0.
         """
         cfg = self.cfg
+        patterns = patterns or (8 if cfg.force_control else 4)  # the force loop settles slower (≈ 0.4 s)
         self.holding = True
-        for rnd in range(2):
+        rounds = 4 if cfg.force_control else 2  # with a force target the deflection keeps moving: re-correct
+        for rnd in range(rounds):
             for _ in range(patterns):
                 self.pattern()
-            if rnd == 0:
+            if rnd < rounds - 1:
                 want = cfg.inclination_deg - cfg.initial_error_deg
                 miss = torch.deg2rad(self.true_inclination_deg() - want)
                 T_MK = knife_tip_transform(self.shape_true, self.L_mm)
@@ -489,7 +499,7 @@ class PlasterBatch:
         T_M = self.mount_pose(self._T_tcp)  # the measured pose (FK of the joints at the last plant tick)
         T_MK = knife_tip_transform(self.shape_est, self.L_mm)
         T_BK = T_M @ T_MK
-        err = inclination_error(self.z_desired.expand(self.B, 3), T_BK[:, :3, 2], T_BK[:, :3, 0])
+        err = inclination_error(self.z_desired, T_BK[:, :3, 2], T_BK[:, :3, 0])
         u = torch.zeros_like(err) if (cfg.open_loop or self.holding) else self.pi.step(err)
         delta = u - self.u_prev
         self.u_prev.copy_(u)

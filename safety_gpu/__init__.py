@@ -12,6 +12,7 @@ Public API only; internals live in ``_``-prefixed modules.
 """
 
 from ._bench import BenchConfig, format_bench, run_bench
+from ._calibration import SensorCalibration, calibrate_sensor, depth_to_points, robot_cloud
 from ._camera import Intrinsics, check_pose, look_at
 from ._collision import CollisionBuffers, SSMZones, check_collision
 from ._demo import demo_step
@@ -55,6 +56,7 @@ __all__ = [
     "SSMZones",
     "SafetyMonitor",
     "SafetyResult",
+    "SensorCalibration",
     "SeparationParams",
     "StopReason",
     "SweepInstances",
@@ -62,17 +64,20 @@ __all__ = [
     "TrajectorySweep",
     "VoxelGrid",
     "WorldCapsules",
+    "calibrate_sensor",
     "capsule_box_distance",
     "check_collision",
     "check_pose",
     "decode_bits",
     "default_grid",
     "demo_step",
+    "depth_to_points",
     "format_bench",
     "lin_path",
     "look_at",
     "render_depth",
     "reproduce_table52",
+    "robot_cloud",
     "run_bench",
     "separation_distance",
     "simulate_run",

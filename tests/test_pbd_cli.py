@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cfw_learn as cl
-from cfw_learn import resolve_device
+from cfw_learn import pbd, resolve_device
 from train import _cmd_pbd as cp
 from train._command import REGISTRY, RunContext
 
@@ -45,11 +44,11 @@ def test_calibrate_pen_quick(tmp_path):
 
 
 def test_calibrate_pen_recording(tmp_path):
-    T_IP = cl.point_pen()
-    pos, z = cl.hole_tool()
-    rec = cl.simulate_holes(T_IP, pos, z, 4, seed=0)
+    T_IP = pbd.point_pen()
+    pos, z = pbd.hole_tool()
+    rec = pbd.simulate_holes(T_IP, pos, z, 4, seed=0)
     path = tmp_path / "rec.npz"
-    np.savez(path, pivot=cl.simulate_pivot(T_IP, 50, seed=1), holes=rec.T_0_I, z_ref=rec.z_ref)
+    np.savez(path, pivot=pbd.simulate_pivot(T_IP, 50, seed=1), holes=rec.T_0_I, z_ref=rec.z_ref)
     m = cp.calibrate_pen(cp.PenConfig(recording=str(path)), _ctx(tmp_path, "rec"))
     np.testing.assert_allclose(np.asarray(m["T_I_P"])[:3, 2], T_IP[:3, 2], atol=1e-6, err_msg="axis from recording")
     np.testing.assert_allclose(np.asarray(m["T_I_P"])[:3, 3], T_IP[:3, 3], atol=1e-9, err_msg="tip from recording")
@@ -58,7 +57,7 @@ def test_calibrate_pen_recording(tmp_path):
 def test_box_quick(tmp_path):
     ctx = _ctx(tmp_path, "pbd box")
     m = cp.box(cp.BoxConfig(quick=True), ctx)
-    scene = cl.load_scene(ctx.path("scene.json"))
+    scene = pbd.load_scene(ctx.path("scene.json"))
     assert len(scene.boxes) == 1 and m["exact_errors"][0] < 1e-9
     mv = json.loads(ctx.path("moveit_collision_objects.json").read_text())
     np.testing.assert_allclose(mv[0]["primitives"][0]["dimensions"], 1.1 * np.array([0.3, 0.5, 0.4]), atol=1e-12)

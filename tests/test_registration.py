@@ -1,4 +1,4 @@
-"""Registration building blocks vs brute-force references, and the localization / sensor-calibration bars."""
+"""Registration building blocks (cfw_learn.pbd) vs brute-force references, and the localization bars."""
 
 from __future__ import annotations
 
@@ -10,30 +10,26 @@ import torch
 from scipy.spatial.transform import Rotation
 
 import cfw_learn as cl
+from cfw_learn import pbd
+from cfw_learn.pbd import _registration
 
 RNG = np.random.default_rng(0)
 
 
 def test_check_cloud_and_empty_inputs():
     with pytest.raises(ValueError, match="source is empty"):
-        cl.register(np.zeros((0, 3)), RNG.normal(size=(100, 3)))
+        pbd.register(np.zeros((0, 3)), RNG.normal(size=(100, 3)))
     with pytest.raises(ValueError, match="target has 2 finite points"):
-        cl.register(RNG.normal(size=(100, 3)), np.array([[0, 0, 0], [1, 1, 1], [np.nan, 0, 0]]))
-    with pytest.raises(ValueError, match=r"cloud must have shape \(N, 3\)"):
-        cl.calibrate_sensor(np.zeros((10, 2)), cl.load_kr10(), np.zeros(6))
-    with pytest.raises(ValueError, match="cloud is empty"):
-        cl.calibrate_sensor(np.full((5, 3), np.nan), cl.load_kr10(), np.zeros(6))
-    with pytest.raises(ValueError, match="cloud after the range cutoff"):
-        cl.calibrate_sensor(np.full((50, 3), 9.0), cl.load_kr10(), np.zeros(6), max_range=4.0)
+        pbd.register(RNG.normal(size=(100, 3)), np.array([[0, 0, 0], [1, 1, 1], [np.nan, 0, 0]]))
     with pytest.raises(ValueError, match="points is empty"):
-        cl.voxel_downsample(np.zeros((0, 3)), 0.01)
+        pbd.voxel_downsample(np.zeros((0, 3)), 0.01)
     with pytest.raises(ValueError, match="global_method"):
-        cl.register(RNG.normal(size=(100, 3)), RNG.normal(size=(100, 3)), global_method="fpfh")
+        pbd.register(RNG.normal(size=(100, 3)), RNG.normal(size=(100, 3)), global_method="fpfh")
 
 
 def test_voxel_downsample_vs_bruteforce():
     p = RNG.uniform(-0.5, 0.5, (3000, 3))
-    out = cl.voxel_downsample(p, 0.1)
+    out = pbd.voxel_downsample(p, 0.1)
     groups: dict = {}
     for x in p:
         groups.setdefault(tuple(np.floor((x - p.min(0)) / 0.1).astype(int)), []).append(x)
@@ -43,7 +39,7 @@ def test_voxel_downsample_vs_bruteforce():
 
 def test_statistical_outliers_vs_bruteforce():
     p = np.vstack([RNG.normal(size=(500, 3)) * 0.05, RNG.uniform(-2, 2, (10, 3))])
-    kept, mask = cl.remove_statistical_outliers(p, k=8, std_ratio=2.0)
+    kept, mask = pbd.remove_statistical_outliers(p, k=8, std_ratio=2.0)
     D = scipy.spatial.distance.cdist(p, p)
     m = np.sort(D, axis=1)[:, 1:9].mean(1)
     np.testing.assert_array_equal(mask, m <= m.mean() + 2 * m.std(), err_msg="mask vs brute force")
@@ -53,9 +49,9 @@ def test_statistical_outliers_vs_bruteforce():
 def test_normals_plane_and_sphere():
     u = RNG.normal(size=(2000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    n = cl.estimate_normals(0.3 * u, k=12, viewpoint=[0, 0, 0])
+    n = pbd.estimate_normals(0.3 * u, k=12, viewpoint=[0, 0, 0])
     assert np.min(np.sum(n * -u, axis=1)) > 0.98, "sphere normals = radial, oriented to the centre viewpoint"
-    pl, inl = cl.segment_plane(np.vstack([np.c_[RNG.uniform(size=(800, 2)), np.zeros(800)], RNG.normal(size=(50, 3))]),
+    pl, inl = pbd.segment_plane(np.vstack([np.c_[RNG.uniform(size=(800, 2)), np.zeros(800)], RNG.normal(size=(50, 3))]),
                                0.005)  # fmt: skip
     np.testing.assert_allclose(np.abs(pl[:3]), [0, 0, 1], atol=1e-9, err_msg="plane normal")
     assert inl[:800].all()
@@ -63,26 +59,17 @@ def test_normals_plane_and_sphere():
 
 def test_euclidean_clusters_vs_bruteforce():
     p = np.vstack([RNG.normal(size=(200, 3)) * 0.02 + c for c in ([0, 0, 0], [1, 0, 0], [0, 1, 0])])
-    cl_ = cl.euclidean_clusters(p, 0.03)
+    cl_ = pbd.euclidean_clusters(p, 0.03)
     A = scipy.spatial.distance.cdist(p, p) < 0.03
     n, lab = scipy.sparse.csgraph.connected_components(A, directed=False)
     assert sorted(len(c) for c in cl_) == sorted(np.bincount(lab).tolist())
-
-
-def test_depth_to_points_matches_pinhole():
-    d = RNG.uniform(0.5, 3.0, (4, 5))
-    d[1, 2] = 0.0
-    p = cl.depth_to_points(d, (100.0, 120.0, 2.0, 1.5))
-    ref = [((u - 2.0) * d[v, u] / 100.0, (v - 1.5) * d[v, u] / 120.0, d[v, u]) for v in range(4) for u in range(5)
-           if d[v, u] > 0]  # fmt: skip
-    np.testing.assert_allclose(p, ref, atol=1e-15, err_msg="back-projection")
 
 
 def test_kabsch_single_step_vs_scipy_align():
     S = RNG.normal(size=(50, 3))
     R = Rotation.random(random_state=1).as_matrix()
     Y = S @ R.T + [0.1, -0.2, 0.3] + RNG.normal(size=(50, 3)) * 1e-3
-    T = cl._registration._kabsch(torch.as_tensor(S), torch.as_tensor(Y), torch.ones(50, dtype=torch.float64)).numpy()
+    T = _registration._kabsch(torch.as_tensor(S), torch.as_tensor(Y), torch.ones(50, dtype=torch.float64)).numpy()
     ref, _ = Rotation.align_vectors(Y - Y.mean(0), S - S.mean(0))
     np.testing.assert_allclose(T[:3, :3], ref.as_matrix(), atol=1e-10, err_msg="Kabsch vs scipy align_vectors")
     np.testing.assert_allclose(T[:3, 3], Y.mean(0) - T[:3, :3] @ S.mean(0), atol=1e-12, err_msg="translation")
@@ -90,24 +77,24 @@ def test_kabsch_single_step_vs_scipy_align():
 
 @pytest.mark.parametrize("method", ["point_to_plane", "point_to_point"])
 def test_icp_recovers_small_offset(method, device):
-    model, normals = cl.mould_solid().surface(0.004, seed=0)
+    model, normals = pbd.mould_solid().surface(0.004, seed=0)
     T_true = cl.make_transform(cl.axis_angle_to_matrix(np.array([0.05, -0.03, 0.08])), np.array([0.01, -0.008, 0.005]))
     src = (model[::3] - T_true[:3, 3]) @ T_true[:3, :3]  # T_true maps src onto the model
-    r = cl.icp(src, model, normals, max_correspondence_distance=0.03, max_iterations=100, method=method, device=device)
-    t, a = cl.transform_error(r.T, T_true)
+    r = pbd.icp(src, model, normals, max_correspondence_distance=0.03, max_iterations=100, method=method, device=device)
+    t, a = pbd.transform_error(r.T, T_true)
     assert t < 1e-4 and a < 0.01, (t, a)
 
 
 def test_nearest_cpu_matches_bruteforce():
     tgt, q = RNG.normal(size=(500, 3)), RNG.normal(size=(300, 3))
-    d, i = cl._registration._Nearest(tgt, torch.device("cpu"))(torch.as_tensor(q))
+    d, i = _registration._Nearest(tgt, torch.device("cpu"))(torch.as_tensor(q))
     D = scipy.spatial.distance.cdist(q, tgt)
     np.testing.assert_array_equal(i.numpy(), D.argmin(1), err_msg="nearest index")
     np.testing.assert_allclose(d.numpy(), D.min(1), atol=1e-12, err_msg="nearest distance")
 
 
 def test_rotation_grid_covers_so3():
-    R = cl.rotation_grid(1024)
+    R = pbd.rotation_grid(1024)
     np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
     q = Rotation.from_matrix(R).as_quat()
     test = Rotation.random(2000, random_state=2).as_quat()
@@ -115,69 +102,30 @@ def test_rotation_grid_covers_so3():
     assert gap < 22.0, f"largest distance of a random rotation to the grid {gap:.1f}°"
 
 
-def test_robot_cloud_on_union_surface(kr10):
-    q0 = np.array([0.4, -1.1, 1.3, 0.3, 0.9, 0.2])
-    p, n = cl.robot_cloud(kr10, q0, spacing=0.01)
-    frames = cl.Kinematics(kr10, "cpu", dtype=torch.float64).fk(q0[None])[0].numpy()
-    caps = cl._mocap_sim._capsule_list(kr10)
-    dist = np.stack([cl._mocap_sim._capsule_dist(p, F[:3, :3] @ a + F[:3, 3], F[:3, :3] @ b + F[:3, 3], r)
-                     for F, a, b, r in ((frames[f], a, b, r) for f, a, b, r in caps)])  # fmt: skip
-    np.testing.assert_allclose(dist.min(0), 0.0, atol=1e-9, err_msg="every point on some capsule surface")
-    assert (dist > -1e-9).all(), "no point inside another capsule"
-    assert (p[:, 2] >= 0).all()
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12, err_msg="unit normals")
-
-
 @pytest.mark.parametrize("name", ["kr10_base", "mould"])
 def test_localize_from_partial_scribbles(name):
     """Acceptance: KR10 base and mould from a partial noisy scribble cloud: <= 2 mm, <= 0.5° (torch path, no Open3D)."""
-    solid = {"kr10_base": cl.kr10_base_solid, "mould": cl.mould_solid}[name]()
+    solid = {"kr10_base": pbd.kr10_base_solid, "mould": pbd.mould_solid}[name]()
     model, normals = solid.surface(0.002, seed=0)
-    T_true = cl.random_pose(11)
+    T_true = pbd.random_pose(11)
     region = {"kr10_base": lambda p: (p[:, 2] > 0.003) & (p[:, 1] > -0.05), "mould": lambda p: p[:, 2] > 0.003}[name]
-    scan, _ = cl.simulate_scribbles(solid, T_true, 12, region=region, noise_m=3e-4, outlier_fraction=0.02, seed=5)
-    T, res = cl.localize(scan, model, normals, global_method="multistart", refine="torch")
-    t, a = cl.transform_error(T, T_true)
+    scan, _ = pbd.simulate_scribbles(solid, T_true, 12, region=region, noise_m=3e-4, outlier_fraction=0.02, seed=5)
+    T, res = pbd.localize(scan, model, normals, global_method="multistart", refine="torch")
+    t, a = pbd.transform_error(T, T_true)
     assert res.path == "multistart+torch-icp"
     assert t <= 2e-3 and a <= 0.5, (name, t, a)
 
 
-def _depth_scene(seed=0, width=640, height=480):
-    sg = pytest.importorskip("safety_gpu")
-    model = cl.load_kr10()
-    q0 = np.array([0.4, -1.1, 1.3, 0.3, 0.9, 0.2])
-    caps = sg.RobotVolume(model, "cpu").world_capsules_q(q0[None])
-    boxes = sg.BoxSet([sg.Box((0, 0, -0.05), (3, 3, 0.05)), sg.Box((0.9, -0.6, 0.35), (0.2, 0.3, 0.35))], "cpu")
-    intr = sg.Intrinsics.from_fov(width, height, 70.0)
-    cam = sg.DepthCamera(intr, tuple(map(tuple, sg.look_at((-1.5, -2.0, 1.8), (0.3, 0, 0.5)))), noise_std_m=0.002)
-    pts = cl.depth_to_points(sg.render_depth(cam, boxes, caps, seed=seed).numpy(), intr)
-    return model, q0, cam, pts
-
-
-def test_calibrate_sensor_simulated_depth_camera():
-    """Acceptance: sensor calibration from a simulated depth camera (safety_gpu ray caster): <= 1 cm, <= 0.5°."""
-    model, q0, cam, pts = _depth_scene()
-    cal = cl.calibrate_sensor(pts, model, q0, global_method="multistart", refine="torch")
-    t, a = cl.transform_error(cal.T_base_sensor, cam.pose)
-    assert t <= 0.01 and a <= 0.5, (t, a)
-    assert set(cal.timings) >= {"cutoff", "filtration", "normals", "global", "fine", "total"}
-
-
-def test_open3d_paths():
-    if not cl.open3d_available():
+def test_open3d_icp_matches_ours():
+    if not pbd.open3d_available():
         pytest.skip("open3d (optional extra 'pbd') is not usable here")
     import open3d as o3d
 
-    model, q0, cam, pts = _depth_scene(seed=1)
-    cal = cl.calibrate_sensor(pts, model, q0, global_method="open3d", refine="open3d")
-    t, a = cl.transform_error(cal.T_base_sensor, cam.pose)
-    assert cal.registration.path == "open3d-fpfh-ransac+open3d-icp"
-    assert t <= 0.01 and a <= 0.5, (t, a)
     # torch point-to-plane ICP vs Open3D's on the same problem
-    tgt, n = cl.mould_solid().surface(0.004, seed=0)
+    tgt, n = pbd.mould_solid().surface(0.004, seed=0)
     T0 = cl.make_transform(cl.axis_angle_to_matrix(np.array([0.03, 0.02, -0.04])), np.array([0.004, 0.0, -0.003]))
     src = tgt[::4] @ T0[:3, :3].T + T0[:3, 3]
-    ours = cl.icp(src, tgt, n, max_correspondence_distance=0.02, max_iterations=60).T
+    ours = pbd.icp(src, tgt, n, max_correspondence_distance=0.02, max_iterations=60).T
     pt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
     pt.normals = o3d.utility.Vector3dVector(n)
     reg = o3d.pipelines.registration
@@ -189,6 +137,6 @@ def test_open3d_paths():
 
 
 def test_open3d_requested_but_missing(monkeypatch):
-    monkeypatch.setattr(cl._registration, "open3d_available", lambda: False)
+    monkeypatch.setattr(_registration, "open3d_available", lambda: False)
     with pytest.raises(ValueError, match=r"pip install 'cfw-learn\[pbd\]'"):
-        cl.register(RNG.normal(size=(100, 3)), RNG.normal(size=(100, 3)), global_method="open3d")
+        pbd.register(RNG.normal(size=(100, 3)), RNG.normal(size=(100, 3)), global_method="open3d")

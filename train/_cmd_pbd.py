@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 import cfw_learn as cl
-from cfw_learn import Config, atomic_write_json, atomic_write_text, check
+import safety_gpu as sg
+from cfw_learn import Config, atomic_write_json, atomic_write_text, check, pbd
 
 from ._command import RunContext, command, upsert_results_md
 
@@ -134,11 +135,11 @@ def _pen_real(cfg: PenConfig, ctx: RunContext) -> dict:
     data = np.load(cfg.recording)
     if "pivot" not in data:
         raise ValueError(f"recording {cfg.recording!r} has no 'pivot' array; expected (N, 4, 4) or (N, 7) poses")
-    piv = cl.pivot_calibration(data["pivot"])
+    piv = pbd.pivot_calibration(data["pivot"])
     out = {"T_I_P": piv.T_I_P, "pivot_stats_mm": piv.stats_mm, "outliers": int((~piv.inliers).sum())}
     table = f"{_STATS_HEAD}\n{_stats_row('pivot residual [mm]', piv.stats_mm)}\n"
     if "holes" in data:
-        o = cl.orientation_calibration(data["holes"], data["z_ref"], piv.T_I_P)
+        o = pbd.orientation_calibration(data["holes"], data["z_ref"], piv.T_I_P)
         out.update(T_I_P=o.T_I_P, orientation_stats_deg=o.stats)
         table += _stats_row("axis error before [°]", o.stats["before"]) + "\n"
         table += _stats_row("axis error after [°]", o.stats["after"]) + "\n"
@@ -158,39 +159,39 @@ def calibrate_pen(cfg: PenConfig, ctx: RunContext) -> dict:
         return _pen_real(cfg, ctx)
     q = cfg.quick
     rng = np.random.default_rng(cfg.seed)
-    noise = cl.MocapNoise(cfg.noise_pos_mm * 1e-3, cfg.noise_rot_deg)
-    noisy_out = cl.MocapNoise(cfg.noise_pos_mm * 1e-3, cfg.noise_rot_deg, cfg.outlier_fraction)
-    T_IP = cl.point_pen(mount_error_deg=cfg.mount_error_deg)
+    noise = pbd.MocapNoise(cfg.noise_pos_mm * 1e-3, cfg.noise_rot_deg)
+    noisy_out = pbd.MocapNoise(cfg.noise_pos_mm * 1e-3, cfg.noise_rot_deg, cfg.outlier_fraction)
+    T_IP = pbd.point_pen(mount_error_deg=cfg.mount_error_deg)
     n = 40 if q else cfg.n_pivot
     cone = (cfg.pivot_cone_deg, cfg.pivot_cone_deg)
     # Table 4.2: pivot, noise-free, and with mocap-like noise + outliers
-    free = cl.simulate_pivot(T_IP, n, cone_deg=cone, seed=rng)
-    noisy = cl.simulate_pivot(T_IP, n, cone_deg=cone, slip_m=1e-4, noise=noisy_out, seed=rng)
+    free = pbd.simulate_pivot(T_IP, n, cone_deg=cone, seed=rng)
+    noisy = pbd.simulate_pivot(T_IP, n, cone_deg=cone, slip_m=1e-4, noise=noisy_out, seed=rng)
     piv = {
-        "nelder-mead, start P=0": cl.pivot_calibration(free, init="zero"),
-        "nelder-mead, start lstsq": cl.pivot_calibration(free),
-        "closed-form lstsq": cl.pivot_calibration(free, method="lstsq"),
-        "noisy + outliers, nelder-mead": cl.pivot_calibration(noisy),
+        "nelder-mead, start P=0": pbd.pivot_calibration(free, init="zero"),
+        "nelder-mead, start lstsq": pbd.pivot_calibration(free),
+        "closed-form lstsq": pbd.pivot_calibration(free, method="lstsq"),
+        "noisy + outliers, nelder-mead": pbd.pivot_calibration(noisy),
     }
     tip_err = {k: 1e3 * float(np.linalg.norm(r.p_I - T_IP[:3, 3])) for k, r in piv.items()}
     # Tables 4.3 / 4.4: orientation with a mounting error
-    pos, z = cl.hole_tool()
+    pos, z = pbd.hole_tool()
     nh = 5 if q else cfg.n_per_hole
-    h_free = cl.simulate_holes(T_IP, pos, z, nh, seed=rng)
-    o_free = cl.orientation_calibration(h_free.T_0_I, h_free.z_ref, piv["nelder-mead, start lstsq"].T_I_P)
-    piv_noisy = cl.pivot_calibration(cl.simulate_pivot(T_IP, n, cone_deg=cone, slip_m=1e-4, noise=noise, seed=rng))
-    h_noisy = cl.simulate_holes(T_IP, pos, z, nh, play_deg=cfg.hole_play_deg, noise=noise, seed=rng)
-    o_noisy = cl.orientation_calibration(h_noisy.T_0_I, h_noisy.z_ref, piv_noisy.T_I_P)
+    h_free = pbd.simulate_holes(T_IP, pos, z, nh, seed=rng)
+    o_free = pbd.orientation_calibration(h_free.T_0_I, h_free.z_ref, piv["nelder-mead, start lstsq"].T_I_P)
+    piv_noisy = pbd.pivot_calibration(pbd.simulate_pivot(T_IP, n, cone_deg=cone, slip_m=1e-4, noise=noise, seed=rng))
+    h_noisy = pbd.simulate_holes(T_IP, pos, z, nh, play_deg=cfg.hole_play_deg, noise=noise, seed=rng)
+    o_noisy = pbd.orientation_calibration(h_noisy.T_0_I, h_noisy.z_ref, piv_noisy.T_I_P)
     # Table 4.5: line pen, phase 1 -> phase 2
-    T1, T2 = cl.line_pen()
+    T1, T2 = pbd.line_pen()
     lc = cfg.line_pivot_cone_deg
     n_lp = 40 if q else cfg.line_pivot_n
-    ph1 = cl.line_pen_phase1(
-        cl.simulate_pivot(T1, n_lp, cone_deg=lc, spin_deg=10.0, slip_m=1e-4, noise=noise, seed=rng),
-        cl.simulate_pivot(T2, n_lp, cone_deg=lc, spin_deg=10.0, slip_m=1e-4, noise=noise, seed=rng),
+    ph1 = pbd.line_pen_phase1(
+        pbd.simulate_pivot(T1, n_lp, cone_deg=lc, spin_deg=10.0, slip_m=1e-4, noise=noise, seed=rng),
+        pbd.simulate_pivot(T2, n_lp, cone_deg=lc, spin_deg=10.0, slip_m=1e-4, noise=noise, seed=rng),
     )
-    tool = cl.line_tool(n_lines=2 if q else cfg.line_lines)
-    rec = cl.simulate_line_tool(
+    tool = pbd.line_tool(n_lines=2 if q else cfg.line_lines)
+    rec = pbd.simulate_line_tool(
         T1,
         T2,
         tool,
@@ -202,7 +203,7 @@ def calibrate_pen(cfg: PenConfig, ctx: RunContext) -> dict:
         seed=rng,
     )
     t0 = time.perf_counter()
-    line = cl.line_pen_calibration(rec, ph1[0].p_I, ph1[1].p_I, line_dirs=tool.directions)
+    line = pbd.line_pen_calibration(rec, ph1[0].p_I, ph1[1].p_I, line_dirs=tool.directions)
     t_line = time.perf_counter() - t0
 
     L = [
@@ -234,7 +235,7 @@ def calibrate_pen(cfg: PenConfig, ctx: RunContext) -> dict:
     for k in ("phase1", "phase2", "lstsq"):
         L.append(_stats_row(k if k != "lstsq" else "linear cross-check", line.stats[k]))
     for k in ("phase1", "phase2"):
-        L.append(_stats_row(f"{k} vs mean", cl.error_stats(line.dir_err_vs_mean_deg[k])))
+        L.append(_stats_row(f"{k} vs mean", pbd.error_stats(line.dir_err_vs_mean_deg[k])))
     L += [
         "",
         f"Noise (noisy runs): {cfg.noise_pos_mm} mm / {cfg.noise_rot_deg}° per axis, hole play "
@@ -307,7 +308,7 @@ class BoxConfig(Config):
 )
 def box(cfg: BoxConfig, ctx: RunContext) -> dict:
     """Build the box, add it to the scene, export; check exactness and noise behaviour on simulated markings."""
-    b = cl.box_from_points(
+    b = pbd.box_from_points(
         cfg.p1,
         cfg.p2,
         cfg.p3,
@@ -316,9 +317,9 @@ def box(cfg: BoxConfig, ctx: RunContext) -> dict:
         safety_scale=cfg.safety_scale,
         name=cfg.name,
     )
-    scene = cl.load_scene(cfg.scene) if cfg.scene else cl.Scene()
+    scene = pbd.load_scene(cfg.scene) if cfg.scene else pbd.Scene()
     scene.add(b)
-    cl.save_scene(ctx.path("scene.json"), scene)
+    pbd.save_scene(ctx.path("scene.json"), scene)
     atomic_write_json(ctx.path("moveit_collision_objects.json"), scene.to_moveit())
     # simulated check: a known box marked with pen noise
     rng = np.random.default_rng(cfg.seed)
@@ -326,13 +327,13 @@ def box(cfg: BoxConfig, ctx: RunContext) -> dict:
     c0, size = np.array([0.7, 0.1, 0.3]), np.array([0.4, 0.3, 0.25])
     corner = lambda s: c0 + R @ (np.asarray(s) * size / 2)  # noqa: E731
     pts = [corner((1, -1, 1)), corner((-1, -1, 1)), corner((-1, 1, 1)), corner((-1, -1, -1))]
-    exact = cl.box_from_points(*pts, safety_scale=1.0)
+    exact = pbd.box_from_points(*pts, safety_scale=1.0)
     errs = {"centre_mm": [], "size_mm": [], "axis_deg": [], "orthonormality": []}
     for _ in range(20 if cfg.quick else cfg.trials):
-        nb = cl.box_from_points(*(p + rng.normal(0, cfg.noise_mm * 1e-3, 3) for p in pts), safety_scale=1.0)
+        nb = pbd.box_from_points(*(p + rng.normal(0, cfg.noise_mm * 1e-3, 3) for p in pts), safety_scale=1.0)
         errs["centre_mm"].append(1e3 * np.linalg.norm(nb.center - c0))
         errs["size_mm"].append(1e3 * np.abs(np.asarray(nb.size) - size).max())
-        errs["axis_deg"].append(cl.transform_error(nb.T_frame_box, exact.T_frame_box)[1])
+        errs["axis_deg"].append(pbd.transform_error(nb.T_frame_box, exact.T_frame_box)[1])
         errs["orthonormality"].append(np.abs(nb.rotation.T @ nb.rotation - np.eye(3)).max())
     exact_err = (
         1e3 * np.linalg.norm(exact.center - c0),
@@ -352,12 +353,12 @@ def box(cfg: BoxConfig, ctx: RunContext) -> dict:
         "",
         _STATS_HEAD,
     ]
-    L += [_stats_row(k, cl.error_stats(v)) for k, v in errs.items()]
+    L += [_stats_row(k, pbd.error_stats(v)) for k, v in errs.items()]
     metrics = {
         "box": b.to_dict(),
         "n_boxes": len(scene.boxes),
         "exact_errors": exact_err,
-        "noisy": {k: cl.error_stats(v) for k, v in errs.items()},
+        "noisy": {k: pbd.error_stats(v) for k, v in errs.items()},
     }
     return _finish(ctx, cfg, "box", "Obstacle boxes from marked points (Eq 4.10–4.15)", "\n".join(L), metrics)
 
@@ -410,7 +411,7 @@ class LocalizeConfig(Config):
         check(self.scan == "" or Path(self.scan).is_file(), "scan", self.scan, "an existing .npy (N, 3) file")
 
 
-_SOLIDS = {"kr10_base": cl.kr10_base_solid, "mould": cl.mould_solid}
+_SOLIDS = {"kr10_base": pbd.kr10_base_solid, "mould": pbd.mould_solid}
 # partial scans: not the bottom (on the table) and not the side against the wall (y < -0.05 m of the object)
 _REGION = {
     "kr10_base": lambda p: (p[:, 2] > 0.003) & (p[:, 1] > -0.05),
@@ -430,7 +431,9 @@ def localize(cfg: LocalizeConfig, ctx: RunContext) -> dict:
         solid = _SOLIDS[cfg.objects[0]]()
         model, normals = solid.surface(0.002)
         g, r = METHODS[cfg.methods[0]]
-        T, res = cl.localize(np.load(cfg.scan), model, normals, cfg.voxel, global_method=g, refine=r, device=ctx.device)
+        T, res = pbd.localize(
+            np.load(cfg.scan), model, normals, cfg.voxel, global_method=g, refine=r, device=ctx.device
+        )
         out = {"T_scan_object": T, "fitness": res.fitness, "rmse_m": res.rmse, "path": res.path}
         atomic_write_json(ctx.path("pose.json"), out)
         return _finish(
@@ -443,8 +446,8 @@ def localize(cfg: LocalizeConfig, ctx: RunContext) -> dict:
         model, normals = solid.surface(0.002, seed=0)
         scans = []  # the same scans for every method
         for _ in range(1 if cfg.quick else cfg.trials):
-            T_true = cl.random_pose(rng)
-            scan, _ = cl.simulate_scribbles(
+            T_true = pbd.random_pose(rng)
+            scan, _ = pbd.simulate_scribbles(
                 solid, T_true, cfg.n_strokes, cfg.stroke_length, region=_REGION[name],
                 noise_m=cfg.noise_mm * 1e-3, outlier_fraction=cfg.outlier_fraction, seed=rng,
             )  # fmt: skip
@@ -453,14 +456,15 @@ def localize(cfg: LocalizeConfig, ctx: RunContext) -> dict:
             g, r = METHODS[method]
             et, er, tt, fit, paths = [], [], [], [], set()
             for k, (T_true, scan) in enumerate(scans):
-                T, res = cl.localize(
+                T, res = pbd.localize(
                     scan, model, normals, cfg.voxel, global_method=g, refine=r, device=ctx.device, seed=k
                 )
-                e = cl.transform_error(T, T_true)
+                e = pbd.transform_error(T, T_true)
                 et.append(1e3 * e[0]), er.append(e[1]), tt.append(res.timings["total"]), paths.add(res.path)
                 fit.append(res.fitness)
             metrics[f"{name}/{method}"] = {
-                "translation_mm": cl.error_stats(et), "rotation_deg": cl.error_stats(er), "time_s": cl.error_stats(tt),
+                "translation_mm": pbd.error_stats(et), "rotation_deg": pbd.error_stats(er),
+                "time_s": pbd.error_stats(tt),
                 "per_trial": {"translation_mm": et, "rotation_deg": er, "fitness": fit},
                 "paths": sorted(paths), "n_points": [len(s) for _, s in scans],
             }  # fmt: skip
@@ -564,7 +568,7 @@ def calibrate_sensor(cfg: SensorConfig, ctx: RunContext) -> dict:
     q0 = np.asarray(cfg.q0, float)
     if cfg.cloud:
         g, r = METHODS[cfg.methods[0]]
-        cal = cl.calibrate_sensor(
+        cal = sg.calibrate_sensor(
             np.load(cfg.cloud), model, q0, cfg.voxel, global_method=g, refine=r, device=ctx.device
         )
         out = {
@@ -575,7 +579,6 @@ def calibrate_sensor(cfg: SensorConfig, ctx: RunContext) -> dict:
         }
         atomic_write_json(ctx.path("sensor_extrinsics.json"), out)
         return _finish(ctx, cfg, "sensor-cloud", "Sensor calibration of a cloud", f"`{cal.registration.path}`", out)
-    import safety_gpu as sg  # the simulated depth cameras (ray casting boxes and the robot's capsules)
 
     caps = sg.RobotVolume(model, "cpu").world_capsules_q(q0[None])
     obstacles = [sg.Box((0.0, 0.0, -0.05), (3.0, 3.0, 0.05))]
@@ -588,13 +591,13 @@ def calibrate_sensor(cfg: SensorConfig, ctx: RunContext) -> dict:
     for k in range(1 if cfg.quick else cfg.n_cameras):
         eye, target = _CAMERAS[k]
         cam = sg.DepthCamera(intr, tuple(map(tuple, sg.look_at(eye, target))), noise_std_m=cfg.noise_m)
-        pts = cl.depth_to_points(sg.render_depth(cam, boxes, caps, seed=cfg.seed + k).numpy(), intr)
+        pts = sg.depth_to_points(sg.render_depth(cam, boxes, caps, seed=cfg.seed + k).numpy(), intr)
         for method in cfg.methods:
             g, r = METHODS[method]
-            cal = cl.calibrate_sensor(
+            cal = sg.calibrate_sensor(
                 pts, model, q0, cfg.voxel, global_method=g, refine=r, device=ctx.device, seed=cfg.seed
             )
-            et, er = cl.transform_error(cal.T_base_sensor, cam.pose)
+            et, er = pbd.transform_error(cal.T_base_sensor, cam.pose)
             key = f"camera{k}/{method}"
             metrics[key] = {
                 "translation_mm": 1e3 * et,

@@ -11,7 +11,6 @@
   the tip tilts by the hole's play and spins freely about its axis).
 * :func:`line_tool` / :func:`simulate_line_tool` — the tool of Fig 4.7: lines of 1 cm-pitch holes tangent to a
   10 cm circle; the pen's tips sit in holes ``i`` and ``i + 3`` and the pen rolls about the line through them.
-* :func:`robot_cloud` — the robot's union capsule surface at a configuration (the ground truth of §5.1.1).
 * :class:`Solid` + :func:`kr10_base_solid` / :func:`mould_solid` + :func:`simulate_scribbles` — CAD-like shapes
   built from boxes, cylinders and spheres (union minus cavities), their dense surface clouds, and pen strokes
   drawn on their surfaces (partial coverage, noise, lifted-pen outliers) for localization (§4.2.3.3).
@@ -23,11 +22,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from ._kinematics import Kinematics
-from ._model import FRAMES, LINKS, RobotModel
-from ._spatial import axis_angle_to_matrix, invert_transform, make_transform, quat_to_matrix, rpy_to_matrix
+from .._spatial import axis_angle_to_matrix, invert_transform, make_transform, quat_to_matrix, rpy_to_matrix
 
 __all__ = [
     "MocapNoise",
@@ -47,7 +43,6 @@ __all__ = [
     "mould_solid",
     "simulate_scribbles",
     "random_pose",
-    "robot_cloud",
 ]
 
 
@@ -555,72 +550,3 @@ def simulate_scribbles(
         meas[lift] = true[lift] + rng.uniform(0.005, 0.03, (int(lift.sum()), 1)) * g
     T = np.asarray(T_world_object, float)
     return meas @ T[:3, :3].T + T[:3, 3], true
-
-
-# ------------------------------------------------------------------------------ the robot's surface cloud
-def _capsule_list(model: RobotModel) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
-    """(frame index, p0, p1, radius) of the link capsules, the F/T sensor and the tool (link frames)."""
-    caps = [
-        (FRAMES.index(n), np.array(model.capsules[n].p0, float), np.array(model.capsules[n].p1, float),
-         float(model.capsules[n].radius))
-        for n in LINKS
-    ]  # fmt: skip
-    caps.append((FRAMES.index("tool0"), np.zeros(3), np.array([0.0, 0.0, model.ft.thickness]), float(model.ft.radius)))
-    if model.tool.capsule is not None:
-        c = model.tool.capsule
-        caps.append((FRAMES.index("ft_sensor"), np.array(c.p0, float), np.array(c.p1, float), float(c.radius)))
-    return caps
-
-
-def _capsule_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
-    ab = b - a
-    L2 = float(ab @ ab)
-    u = np.clip(((p - a) @ ab) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
-    return np.linalg.norm(p - (a + u[:, None] * ab), axis=1) - r
-
-
-def robot_cloud(model: RobotModel, q0, spacing: float = 0.005, floor_z: float | None = 0.0, seed=0):
-    """Synthetic cloud of the robot at ``q0``: the union surface of its capsules, in the base frame.
-
-    Args:
-        model: The robot (link capsules, F/T sensor, tool).
-        q0: Joint vector ``(6,)`` (rad).
-        spacing: About one point per ``spacing²`` of surface (m).
-        floor_z: Drop points below this height (not visible through the floor); ``None`` keeps all.
-        seed: Sampling seed.
-
-    Returns:
-        ``(points (n, 3), outward normals (n, 3))``.
-    """
-    q = model.check_q(np.asarray(q0, dtype=np.float64).reshape(1, -1), "q0")
-    frames = Kinematics(model, "cpu", dtype=torch.float64).fk(q)[0].cpu().numpy()
-    rng = np.random.default_rng(seed)
-    world = []
-    for f, p0, p1, r in _capsule_list(model):
-        T = frames[f]
-        world.append((T[:3, :3] @ p0 + T[:3, 3], T[:3, :3] @ p1 + T[:3, 3], r))
-    pts, nrm = [], []
-    for k, (a, b, r) in enumerate(world):
-        L = float(np.linalg.norm(b - a))
-        axis = (b - a) / L if L > 0 else np.array([0.0, 0.0, 1.0])
-        e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
-        n_side = int(2 * np.pi * r * L / spacing**2)
-        n_sph = max(int(4 * np.pi * r * r / spacing**2), 8)
-        phi = rng.uniform(0, 2 * np.pi, n_side)
-        u_side = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
-        p_side = a + rng.uniform(0, L, n_side)[:, None] * axis + r * u_side
-        u_sph = rng.normal(size=(n_sph, 3))
-        u_sph /= np.linalg.norm(u_sph, axis=1, keepdims=True)
-        p_sph = np.where((u_sph @ axis >= 0)[:, None], b, a) + r * u_sph
-        p, u = np.concatenate([p_side, p_sph]), np.concatenate([u_side, u_sph])
-        n = len(p)
-        keep = np.ones(n, bool)
-        for j, (a2, b2, r2) in enumerate(world):
-            if j != k:
-                keep &= _capsule_dist(p, a2, b2, r2) > 1e-9
-        if floor_z is not None:
-            keep &= p[:, 2] >= floor_z
-        pts.append(p[keep]), nrm.append(u[keep])
-    return np.concatenate(pts), np.concatenate(nrm)

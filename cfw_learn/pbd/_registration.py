@@ -1,4 +1,4 @@
-"""Registration of known objects and sensor calibration (thesis §4.2.3.3 and §5.1.1), acquisition-agnostic.
+"""Registration of a scan to a known model (thesis §4.2.3.3; also behind ``safety_gpu.calibrate_sensor``, §5.1.1).
 
 Pipeline of :func:`register` (scan = *source*, known model = *target*; the result maps source points into
 the target frame, as the thesis' "transformation that transforms the scanned point cloud to the known model"):
@@ -17,12 +17,6 @@ the target frame, as the thesis' "transformation that transforms the scanned poi
 ``"auto"`` picks Open3D for both stages when it imports (and falls back to ``multistart`` when the FPFH result's
 fitness is below ``min_fitness``), else ``multistart`` + ``torch``; the result names the path that produced it
 (:attr:`RegistrationResult.path`).
-
-**Sensor calibration** (:func:`calibrate_sensor`): the robot's cloud at a known ``q0`` is synthesized from the
-model's capsules (:func:`robot_cloud`: links, F/T sensor, tool; union surface only, nothing below the floor),
-the sensor's cloud is cut to a range (the thesis' "cutoff"), large flat patches (floor, walls, box faces) are
-removed, and the rest is registered to the synthetic cloud: ``T_S,k = T_base_sensor``. Stage timings follow
-Table 5.1.
 """
 
 from __future__ import annotations
@@ -39,20 +33,16 @@ import scipy.sparse.csgraph
 import scipy.spatial
 import torch
 
-from ._device import resolve_device
-from ._mocap_sim import robot_cloud
-from ._model import RobotModel
-from ._spatial import axis_angle_to_matrix, invert_transform, matrix_to_axis_angle, quat_to_matrix
+from .._device import resolve_device
+from .._spatial import axis_angle_to_matrix, invert_transform, matrix_to_axis_angle, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "RegistrationResult",
     "ICPResult",
-    "SensorCalibration",
     "open3d_available",
     "check_cloud",
-    "depth_to_points",
     "remove_statistical_outliers",
     "voxel_downsample",
     "estimate_normals",
@@ -64,8 +54,6 @@ __all__ = [
     "global_multistart",
     "register",
     "localize",
-    "robot_cloud",
-    "calibrate_sensor",
     "transform_error",
 ]
 
@@ -111,23 +99,6 @@ def check_cloud(points, name: str = "points", min_points: int = 1) -> np.ndarray
         what = "is empty" if len(p) == 0 else f"has {len(p)} finite points"
         raise ValueError(f"{name} {what}; expected a (N, 3) cloud with at least {min_points} finite points")
     return p
-
-
-def depth_to_points(depth, intrinsics, max_range: float | None = None) -> np.ndarray:
-    """Back-project a z-depth image ``(H, W)`` (m; 0/NaN = no return) to sensor-frame points ``(n, 3)``.
-
-    ``intrinsics``: ``(fx, fy, cx, cy)`` or an object with those attributes (OpenCV pinhole, pixel centres at
-    integer coordinates). Pixels beyond ``max_range`` (z) are cut off.
-    """
-    d = np.asarray(depth.numpy() if hasattr(depth, "numpy") else depth, dtype=np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"depth must be a (H, W) image, got shape {d.shape}")
-    fx, fy, cx, cy = (
-        (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy) if hasattr(intrinsics, "fx") else intrinsics
-    )
-    v, u = np.nonzero(np.isfinite(d) & (d > 0) & (d <= (max_range if max_range is not None else np.inf)))
-    z = d[v, u]
-    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1)
 
 
 def remove_statistical_outliers(points, k: int = 16, std_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
@@ -727,69 +698,3 @@ def localize(
     """Pose ``T_scan_model`` of a known object in the scan's frame (e.g. the mocap frame), and the registration."""
     res = register(scan, model_points, model_normals, voxel=voxel, **kwargs)
     return res.T_source_target, res
-
-
-# --------------------------------------------------------------------------------------------- sensor
-@dataclass(frozen=True)
-class SensorCalibration:
-    """Sensor extrinsics from :func:`calibrate_sensor`: ``T_base_sensor`` (= ``T_S,k``), the registration, timings."""
-
-    T_base_sensor: np.ndarray = field(repr=False)
-    registration: RegistrationResult
-    timings: dict[str, float]
-
-
-def calibrate_sensor(
-    cloud,
-    model: RobotModel,
-    q0,
-    voxel: float = 0.01,
-    max_range: float | None = 4.0,
-    remove_planes: bool = True,
-    plane_min_width: float = 0.25,
-    anchors: int = 8,
-    model_spacing: float = 0.005,
-    **kwargs,
-) -> SensorCalibration:
-    """Sensor calibration of §5.1.1: register the sensor's cloud of the robot at ``q0`` to the synthetic robot cloud.
-
-    Stages (Table 5.1): *cutoff* — drop points beyond ``max_range`` and large flat patches (floor, walls, tables,
-    box faces: :func:`remove_planar_patches`, ``voxel`` threshold, ``plane_min_width`` wide); *robot detection* —
-    the global stage of :func:`register` on what remains (clutter is handled by the trimmed scores and the extra
-    ``anchors``); *fine tuning* — point-to-plane ICP.
-
-    Args:
-        cloud: The sensor's points ``(N, 3)`` in its own frame (e.g. :func:`depth_to_points` of a depth image).
-        model: The robot model.
-        q0: The known joint vector at capture time ``(6,)``.
-        voxel: Global-stage voxel (m).
-        max_range: Cutoff distance from the sensor (m; ``None`` = none).
-        remove_planes: Remove flat patches at least ``plane_min_width`` (m) wide in both directions.
-        plane_min_width: See ``remove_planes`` (the widest flat strip a capsule link yields is ~0.1 m).
-        anchors: Extra translation starts of the multistart search (clutter), see :func:`global_multistart`.
-        model_spacing: Synthetic-cloud spacing (m).
-        **kwargs: Passed to :func:`register` (``global_method``, ``refine``, ``device``, ``seed``, ...).
-
-    Returns:
-        :class:`SensorCalibration` with ``T_base_sensor`` (= ``T_S,k``).
-
-    Raises:
-        ValueError: An empty cloud (before or after the cutoff), no robot-sized cluster, a bad ``q0``.
-    """
-    t0 = time.perf_counter()
-    p = check_cloud(cloud, "cloud")
-    p = p[np.linalg.norm(p, axis=1) > 1e-9]
-    if max_range is not None:
-        p = p[np.linalg.norm(p, axis=1) <= max_range]
-    p = voxel_downsample(check_cloud(p, "cloud after the range cutoff", 6), voxel)
-    if remove_planes:
-        p = remove_planar_patches(p, voxel, plane_min_width, seed=kwargs.get("seed", 0))[0]
-    check_cloud(p, "cloud after the cutoff", 6)
-    t_cut = time.perf_counter() - t0
-    tgt, tgt_n = robot_cloud(model, q0, model_spacing)
-    kwargs.setdefault("viewpoint", np.zeros(3))
-    kwargs.setdefault("anchors", anchors)
-    best = register(p, tgt, tgt_n, voxel=voxel, **kwargs)
-    timings = {"cutoff": t_cut, **best.timings, "total": time.perf_counter() - t0}
-    log.info("calibrate_sensor: %s, fitness %.3f, %.2f s", best.path, best.fitness, timings["total"])
-    return SensorCalibration(best.T_target_source, best, timings)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_text
-from ._spatial import make_transform, matrix_to_quat, pose7_to_matrix
+from .._io import atomic_write_text
+from .._spatial import make_transform, matrix_to_quat, pose7_to_matrix
 
 __all__ = ["SketchBox", "Scene", "box_from_points", "save_scene", "load_scene", "SCENE_FORMAT"]
 

@@ -29,7 +29,7 @@ import numpy as np
 import scipy.optimize
 import scipy.spatial.distance
 
-from ._spatial import make_transform, matrix_to_pose7, matrix_to_rpy, pose7_to_matrix, rpy_to_matrix
+from .._spatial import make_transform, matrix_to_pose7, matrix_to_rpy, pose7_to_matrix, rpy_to_matrix
 
 log = logging.getLogger(__name__)
 

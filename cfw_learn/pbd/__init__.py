@@ -1,0 +1,118 @@
+"""cfw_learn.pbd — programming by demonstration (thesis §4.2): the virtual pen, workspace sketching, localization.
+
+* Virtual-pen calibration (§4.2.1, Eq 4.3–4.8): :func:`pivot_calibration`, :func:`orientation_calibration`,
+  :func:`line_pen_phase1` / :func:`line_pen_calibration`.
+* Workspace sketching (§4.2.3.2, Eq 4.10–4.15): :func:`box_from_points`, :class:`Scene` (JSON, MoveIt export).
+* Registration of a scan to a known model (§4.2.3.3): :func:`register`, :func:`localize`, :func:`icp` and the
+  point-cloud steps they are built from. ``safety_gpu.calibrate_sensor`` (§5.1.1) uses them too.
+* Simulated recordings with known ground truth for all of the above: :class:`MocapNoise`, :func:`simulate_pivot`,
+  :func:`simulate_holes`, :func:`simulate_line_tool`, :class:`Solid`, :func:`simulate_scribbles`.
+
+Needs only the core dependencies; Open3D (the optional ``pbd`` extra) adds the FPFH + RANSAC registration path.
+Public API only; internals live in ``_``-prefixed modules.
+"""
+
+from ._mocap_sim import (
+    HoleRecording,
+    LineTool,
+    MocapNoise,
+    Primitive,
+    Solid,
+    hole_tool,
+    kr10_base_solid,
+    line_pen,
+    line_tool,
+    mould_solid,
+    perturb_poses,
+    point_pen,
+    random_pose,
+    simulate_holes,
+    simulate_line_tool,
+    simulate_pivot,
+    simulate_scribbles,
+)
+from ._pen import (
+    LinePenResult,
+    OrientationResult,
+    PivotResult,
+    error_stats,
+    line_pen_calibration,
+    line_pen_phase1,
+    orientation_calibration,
+    pivot_calibration,
+    pivot_lstsq,
+    tip_points,
+    tip_poses,
+)
+from ._registration import (
+    ICPResult,
+    RegistrationResult,
+    check_cloud,
+    estimate_normals,
+    euclidean_clusters,
+    global_multistart,
+    icp,
+    localize,
+    open3d_available,
+    register,
+    remove_planar_patches,
+    remove_statistical_outliers,
+    rotation_grid,
+    segment_plane,
+    transform_error,
+    voxel_downsample,
+)
+from ._sketch import SCENE_FORMAT, Scene, SketchBox, box_from_points, load_scene, save_scene
+
+__all__ = [
+    "SCENE_FORMAT",
+    "HoleRecording",
+    "ICPResult",
+    "LinePenResult",
+    "LineTool",
+    "MocapNoise",
+    "OrientationResult",
+    "PivotResult",
+    "Primitive",
+    "RegistrationResult",
+    "Scene",
+    "SketchBox",
+    "Solid",
+    "box_from_points",
+    "check_cloud",
+    "error_stats",
+    "estimate_normals",
+    "euclidean_clusters",
+    "global_multistart",
+    "hole_tool",
+    "icp",
+    "kr10_base_solid",
+    "line_pen",
+    "line_pen_calibration",
+    "line_pen_phase1",
+    "line_tool",
+    "load_scene",
+    "localize",
+    "mould_solid",
+    "open3d_available",
+    "orientation_calibration",
+    "perturb_poses",
+    "pivot_calibration",
+    "pivot_lstsq",
+    "point_pen",
+    "random_pose",
+    "register",
+    "remove_planar_patches",
+    "remove_statistical_outliers",
+    "rotation_grid",
+    "save_scene",
+    "segment_plane",
+    "simulate_holes",
+    "simulate_line_tool",
+    "simulate_pivot",
+    "simulate_scribbles",
+    "tip_points",
+    "tip_poses",
+    "transform_error",
+    "voxel_downsample",
+]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.optimize
@@ -51,6 +53,50 @@ def test_pivot_noisy_with_outliers_rejects_them(pen):
     assert np.linalg.norm(r.p_I - pen[:3, 3]) < 0.5e-3
     naive = pbd.pivot_calibration(T, method="lstsq", outlier_k=None)
     assert np.linalg.norm(naive.p_I - pen[:3, 3]) > np.linalg.norm(r.p_I - pen[:3, 3])
+
+
+def _normal_matrix_condition(T: np.ndarray) -> float:
+    """Reference: cond of ``[R_i  −I]`` from the eigenvalues of its normal matrix, assembled by sums."""
+    R, n = T[:, :3, :3], len(T)
+    S = R.sum(axis=0)
+    M = np.block([[n * np.eye(3), -S.T], [-S, n * np.eye(3)]])
+    ev = np.linalg.eigvalsh(M)
+    return float(np.sqrt(ev[-1] / ev[0]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pivot_narrow_cone_warns_with_condition(pen, seed):
+    """A ±3° tilt cone with mocap-like noise leaves the tip millimetres off: it must warn and say how badly."""
+    T = pbd.simulate_pivot(pen, 200, cone_deg=(3.0, 3.0), slip_m=1e-4, noise=pbd.MocapNoise.mocap_like(), seed=seed)
+    with pytest.warns(UserWarning, match="poorly conditioned: condition number"):
+        r = pbd.pivot_calibration(T)
+    np.testing.assert_allclose(r.condition, _normal_matrix_condition(T[r.inliers]), rtol=1e-9, err_msg="condition")
+    assert r.condition > 40
+    assert np.linalg.norm(r.p_I - pen[:3, 3]) > 2e-3, "the error the warning is about"
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pivot_wide_cone_no_warning(pen, seed):
+    T = pbd.simulate_pivot(pen, 200, cone_deg=(30.0, 30.0), slip_m=1e-4, noise=pbd.MocapNoise.mocap_like(), seed=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = pbd.pivot_calibration(T)
+    np.testing.assert_allclose(r.condition, _normal_matrix_condition(T[r.inliers]), rtol=1e-9, err_msg="condition")
+    assert r.condition < 6
+    assert np.linalg.norm(r.p_I - pen[:3, 3]) < 0.5e-3
+
+
+def test_pivot_condition_threshold_and_line_pen_phase1(pen):
+    T = pbd.simulate_pivot(pen, 100, cone_deg=(3.0, 3.0), spin_deg=10.0, seed=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ph1 = pbd.line_pen_phase1(T, T)  # poorly conditioned by construction; phase 2 corrects it: no warning
+        pbd.pivot_calibration(T, max_condition=None)
+    assert ph1[0].condition > 40
+    with pytest.warns(UserWarning, match="poorly conditioned"):
+        pbd.line_pen_phase1(T, T, max_condition=20.0)
+    with pytest.raises(ValueError, match="max_condition = 0.5"):
+        pbd.pivot_calibration(T, max_condition=0.5)
 
 
 @pytest.mark.parametrize("what", ["none", "one_axis"])

@@ -8,6 +8,9 @@ poses, metres and radians; the statistics are reported in millimetres and degree
 * :func:`pivot_calibration` — the tip is held in a fixed point while the markers move. Eq 4.4 is
   minimized with Nelder–Mead (as in the thesis) from the closed-form linear least-squares pivot solution
   ``R_i p + t_i = c`` (which is also returned as a cross-check), with optional robust outlier rejection.
+  Its conditioning is reported (:attr:`PivotResult.condition`, the condition number of that linear system, about
+  ``2 / θ`` for an RMS tilt ``θ`` (rad) about the least-excited axis) and a poorly conditioned spread warns: a
+  tilt of ±3° gives ~46 and tip errors of several mm with mocap-like noise (they grow about as ``condition²``).
 * :func:`orientation_calibration` — the tip is placed in holes of known inclination; Eq 4.5 is maximized
   over yaw-pitch-roll of ``R_I^P`` with Nelder–Mead; the closed-form optimum of the tip axis (normalized
   mean of ``R_ijᵀ z_ref,i``) is the cross-check. Only the tip axis is observable (the tip is axially
@@ -23,6 +26,7 @@ poses, metres and radians; the statistics are reported in millimetres and degree
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -140,6 +144,8 @@ class PivotResult:
         inliers: Mask of the samples used ``(N,)``.
         p_I_lstsq: Closed-form linear least-squares tip position (m), the cross-check.
         excursion_deg: RMS rotation excursion about the least-excited axis (deg; 0 = degenerate).
+        condition: Condition number of the linear pivot system ``[R_i  −I] [p; c] = −t_i`` over the inliers
+            (≈ ``2 / excursion`` in rad; ~5 for a ±30° tilt cone, ~46 for ±3°): how much the tip error is amplified.
         method: ``"nelder-mead"`` or ``"lstsq"``.
         nm_iterations: Nelder–Mead iterations (0 for ``lstsq``).
     """
@@ -152,6 +158,7 @@ class PivotResult:
     inliers: np.ndarray = field(repr=False)
     p_I_lstsq: np.ndarray
     excursion_deg: float
+    condition: float
     method: str
     nm_iterations: int = 0
 
@@ -160,6 +167,16 @@ def _excursion(R: np.ndarray) -> float:
     """RMS rotation excursion (rad) about the least-excited axis: σ_min of the stacked ``R_i − R̄``, / √N."""
     B = (R - R.mean(axis=0)).reshape(-1, 3)
     return float(np.linalg.svd(B, compute_uv=False)[-1] / np.sqrt(len(R)))
+
+
+def _pivot_system(R: np.ndarray) -> np.ndarray:
+    """The matrix ``[R_i  −I]`` stacked ``(3N, 6)`` of the linear pivot system over ``(p, c)``."""
+    return np.concatenate([R, -np.broadcast_to(np.eye(3), R.shape)], axis=2).reshape(-1, 6)
+
+
+def _condition(R: np.ndarray) -> float:
+    sv = np.linalg.svd(_pivot_system(R), compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
 
 
 def pivot_lstsq(T_0_I, min_excursion_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -183,8 +200,7 @@ def pivot_lstsq(T_0_I, min_excursion_deg: float = 1.0) -> tuple[np.ndarray, np.n
             f"T_0_I: degenerate pivot data, the rotation excursion about the least-excited axis is {exc:.3g} deg; "
             f"expected >= {min_excursion_deg} deg (rotate the pen about at least two axes around its fixed tip)"
         )
-    A = np.concatenate([R, -np.broadcast_to(np.eye(3), R.shape)], axis=2).reshape(-1, 6)
-    x = np.linalg.lstsq(A, -t.reshape(-1), rcond=None)[0]
+    x = np.linalg.lstsq(_pivot_system(R), -t.reshape(-1), rcond=None)[0]
     return x[:3], x[3:]
 
 
@@ -224,6 +240,7 @@ def pivot_calibration(
     init: str | np.ndarray = "lstsq",
     outlier_k: float | None = 4.0,
     min_excursion_deg: float = 1.0,
+    max_condition: float | None = 20.0,
     xatol: float = 1e-11,
     maxiter: int = 4000,
 ) -> PivotResult:
@@ -236,6 +253,9 @@ def pivot_calibration(
         outlier_k: Reject samples whose residual exceeds ``outlier_k`` robust sigmas (MAD) of the closed-form
             fit (iterated); ``None`` keeps every sample.
         min_excursion_deg: Degeneracy threshold, see :func:`pivot_lstsq`.
+        max_condition: Warn (``UserWarning``) when :attr:`PivotResult.condition` exceeds this (``None``: never).
+            The default 20 is a tilt of about ±7° about the least-excited axis; with mocap-like noise
+            (0.15 mm, 0.25°) the tip is then ~1 mm off, at ±3° (condition ~46) ~4 mm, at ±2° (~70) ~8 mm.
         xatol: Nelder–Mead position tolerance (m).
         maxiter: Nelder–Mead iteration cap per restart.
 
@@ -249,6 +269,8 @@ def pivot_calibration(
         raise ValueError(f"method = {method!r}: expected 'nelder-mead' or 'lstsq'")
     if outlier_k is not None and not (np.isfinite(outlier_k) and outlier_k > 1):
         raise ValueError(f"outlier_k = {outlier_k!r}: expected a factor > 1 or None")
+    if max_condition is not None and not (np.isfinite(max_condition) and max_condition >= 1):
+        raise ValueError(f"max_condition = {max_condition!r}: expected a condition number >= 1 or None")
     T = as_poses(T_0_I, "T_0_I", min_count=3).reshape(-1, 4, 4)
     keep = np.ones(len(T), bool)
     p_ls, c_ls = pivot_lstsq(T, min_excursion_deg)
@@ -279,6 +301,15 @@ def pivot_calibration(
         p, _, nit = _nelder_mead(lambda x: _eq44(x, R, t), x0, step, xatol, 1e-16, maxiter, restarts=3)
     X = Ti[:, :3, :3] @ p + Ti[:, :3, 3]
     res_mm = 1e3 * _pivot_residuals(Ti, p)
+    exc, cond = float(np.degrees(_excursion(Ti[:, :3, :3]))), _condition(Ti[:, :3, :3])
+    if max_condition is not None and cond > max_condition:
+        warnings.warn(
+            f"pivot calibration is poorly conditioned: condition number {cond:.3g} > {max_condition:g} (the pen "
+            f"turned only {exc:.2g}° RMS about its least-excited axis), so the tip may be off by millimetres; "
+            "tilt the pen further (±15° or more about two axes)",
+            UserWarning,
+            stacklevel=2,
+        )
     return PivotResult(
         p_I=p,
         p_0=X.mean(axis=0),
@@ -287,7 +318,8 @@ def pivot_calibration(
         stats_mm=error_stats(res_mm),
         inliers=keep,
         p_I_lstsq=p_ls,
-        excursion_deg=float(np.degrees(_excursion(Ti[:, :3, :3]))),
+        excursion_deg=exc,
+        condition=cond,
         method=method,
         nm_iterations=nit,
     )
@@ -432,7 +464,13 @@ class LinePenResult:
 
 
 def line_pen_phase1(T_master, T_slave, **kwargs) -> tuple[PivotResult, PivotResult]:
-    """Phase 1: independent pivot calibrations of master and slave tip (``kwargs``: :func:`pivot_calibration`)."""
+    """Phase 1: independent pivot calibrations of master and slave tip (``kwargs``: :func:`pivot_calibration`).
+
+    The second pin limits the tilt toward it (a few degrees), so these pivots are poorly conditioned about one axis
+    by construction (see :attr:`PivotResult.condition`); phase 2 (:func:`line_pen_calibration`) corrects them, so
+    no conditioning warning is raised here unless ``max_condition`` is passed.
+    """
+    kwargs.setdefault("max_condition", None)
     return pivot_calibration(T_master, **kwargs), pivot_calibration(T_slave, **kwargs)
 
 

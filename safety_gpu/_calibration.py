@@ -116,6 +116,7 @@ def calibrate_sensor(
     plane_min_width: float = 0.25,
     anchors: int = 8,
     model_spacing: float = 0.005,
+    min_fitness: float = 0.5,
     **kwargs,
 ) -> SensorCalibration:
     """Sensor calibration of §5.1.1: register the sensor's cloud of the robot at ``q0`` to the synthetic robot cloud.
@@ -135,6 +136,11 @@ def calibrate_sensor(
         plane_min_width: See ``remove_planes`` (the widest flat strip a capsule link yields is ~0.1 m).
         anchors: Extra translation starts of the multistart search (clutter), see :func:`global_multistart`.
         model_spacing: Synthetic-cloud spacing (m).
+        min_fitness: The fitness gate of :func:`~cfw_learn.pbd.register`. What remains after the cutoff still holds
+            clutter (the box obstacle of Table 5.1's scene leaves a fitness of ~0.7 at the true pose), so the gate is
+            lower than for a scan of the object alone; the penetration check (the robot's capsules are solid)
+            rejects poses that put the cloud inside the robot. A result that fails either warns and has
+            ``registration.accepted == False``.
         **kwargs: Passed to :func:`register` (``global_method``, ``refine``, ``device``, ``seed``, ...).
 
     Returns:
@@ -156,7 +162,7 @@ def calibrate_sensor(
     tgt, tgt_n = robot_cloud(model, q0, model_spacing)
     kwargs.setdefault("viewpoint", np.zeros(3))
     kwargs.setdefault("anchors", anchors)
-    best = register(p, tgt, tgt_n, voxel=voxel, **kwargs)
+    best = register(p, tgt, tgt_n, voxel=voxel, min_fitness=min_fitness, **kwargs)
     timings = {"cutoff": t_cut, **best.timings, "total": time.perf_counter() - t0}
     log.info("calibrate_sensor: %s, fitness %.3f, %.2f s", best.path, best.fitness, timings["total"])
     return SensorCalibration(best.T_target_source, best, timings)

@@ -114,6 +114,88 @@ def test_localize_from_partial_scribbles(name):
     t, a = pbd.transform_error(T, T_true)
     assert res.path == "multistart+torch-icp"
     assert t <= 2e-3 and a <= 0.5, (name, t, a)
+    assert res.accepted and res.penetration == 0.0, (res.fitness, res.penetration)
+
+
+@pytest.fixture(scope="module")
+def mould():
+    solid = pbd.mould_solid()
+    return solid, *solid.surface(0.002, seed=0)
+
+
+def test_penetration_vs_sdf(mould):
+    """Reference: the solid's exact signed distance. Outside points never count; deep inside points do, but for a
+    few beside a concave edge (a rib on the top face), whose nearest samples on the rib's side face away."""
+    solid, model, normals = mould
+    p = RNG.uniform([-0.2, -0.15, -0.05], [0.2, 0.15, 0.15], (10000, 3))
+    sdf = solid.sdf(p)
+    depth = 0.008
+    assert pbd.penetration(p[sdf > 0], model, normals, depth) == 0.0
+    assert pbd.penetration(p[sdf < -2 * depth], model, normals, depth) >= 0.98
+    np.testing.assert_allclose(
+        pbd.penetration(p, model, normals, depth),
+        np.mean(sdf < -depth),
+        atol=0.01,
+        err_msg="fraction inside vs the SDF",
+    )
+    with pytest.raises(ValueError, match="target_normals must have shape"):
+        pbd.penetration(p, model, normals[:10], depth)
+
+
+def _mould_scan(mould, seed, outliers=0.1):
+    solid, model, normals = mould
+    rng = np.random.default_rng(seed)
+    T_true = pbd.random_pose(rng)
+    scan, _ = pbd.simulate_scribbles(
+        solid,
+        T_true,
+        12,
+        region=lambda p: (p[:, 2] > 0.003) & (p[:, 1] > -0.09),
+        noise_m=3e-4,
+        outlier_fraction=outliers,
+        seed=rng,
+    )
+    return T_true, scan
+
+
+def _fitness(x, model):
+    return float((scipy.spatial.cKDTree(model).query(x)[0] < 0.004).mean())
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_penetration_catches_flipped_mould_not_true_pose(mould, seed):
+    """10 % lifted-pen outliers: the true pose puts no stroke inside the mould; a 180° flip (ICP-refined from a turn
+    about x (the 80 mm / 180° flips of the localization study) or z through the block centre) puts over 5 % inside."""
+    solid, model, normals = mould
+    T_true, scan = _mould_scan(mould, seed)
+    src = (scan - T_true[:3, 3]) @ T_true[:3, :3]  # object frame
+    assert pbd.penetration(src, model, normals, 0.004) == 0.0, "a good fit is never rejected by the check"
+    c = np.array([0.0, 0.0, 0.04])
+    for axis in np.eye(3)[[0, 2]]:
+        R = cl.axis_angle_to_matrix(np.pi * axis)
+        T = cl.make_transform(R, c - R @ c)
+        for dist in (0.024, 0.012, 0.004, 0.002):
+            T = pbd.icp(src, model, normals, T, dist, 60).T
+        assert pbd.transform_error(T, np.eye(4))[1] > 90, "ICP stayed in the flipped basin"
+        x = src @ T[:3, :3].T + T[:3, 3]
+        assert pbd.penetration(x, model, normals, 0.004) > 0.05, (axis, _fitness(x, model))
+
+
+def test_register_penetration_check_flags_a_flip_that_passes_the_fitness_gate(mould):
+    """A seeded trial (10 % outliers) whose best multistart hypotheses are wrong: the mould upside down (81 mm /
+    180°, fitness 0.68). With the fitness gate lowered to 0.6 that flip passes it and, without the penetration
+    check, is returned as accepted; with the check (18 % of the strokes inside the part) it is flagged."""
+    solid, model, normals = mould
+    T_true, scan = _mould_scan(mould, 1001)
+    kw = {"global_method": "multistart", "refine": "torch", "min_fitness": 0.6}
+    T, res = pbd.localize(scan, model, normals, 0.004, max_penetration=None, **kw)
+    assert res.accepted and pbd.transform_error(T, T_true)[1] > 90, (res.fitness, res.penetration)
+    with pytest.warns(UserWarning, match="result not accepted"):
+        T, res = pbd.localize(scan, model, normals, 0.004, **kw)
+    t, a = pbd.transform_error(T, T_true)
+    assert not res.accepted and res.penetration > 0.05 and res.fitness >= 0.6, (t, a, res.fitness, res.penetration)
+    with pytest.raises(ValueError, match="max_penetration"):
+        pbd.register(scan, model, normals, max_penetration=2.0)
 
 
 def test_open3d_icp_matches_ours():

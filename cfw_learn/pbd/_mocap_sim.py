@@ -432,6 +432,16 @@ class Solid:
             pts.append(p[keep]), nrm.append(-n[keep])
         return np.concatenate(pts), np.concatenate(nrm)
 
+    def on_boundary(self, p, delta: float = 1e-4) -> np.ndarray:
+        """Mask ``(n,)``: the zero-level point lies on the outer boundary, not on a face shared inside the union.
+
+        Two primitives that touch (a boss standing on a block) share a face where ``min`` of their distances is zero
+        too; a step of ``delta`` along some axis leaves the solid only from an exposed face.
+        """
+        p = np.atleast_2d(np.asarray(p, float))
+        out = np.max([self.sdf(p + sg * delta * u) for u in np.eye(3) for sg in (1.0, -1.0)], axis=0)
+        return out > 0.25 * delta  # an exposed face of normal n gives delta · max|n_i| >= delta / √3
+
     def project(self, p: np.ndarray, iters: int = 8) -> np.ndarray:
         """Points moved onto the surface along the numerical SDF gradient (Newton steps)."""
         p = np.array(p, float)
@@ -501,7 +511,8 @@ def simulate_scribbles(
 
     Each stroke starts at a random surface point allowed by ``region`` (a predicate on object-frame points;
     default: not the bottom face, which stands on the table), walks ``step`` at a time along a slowly turning
-    tangent direction, re-projected onto the surface, and ends after ``stroke_length`` or on leaving the region.
+    tangent direction, re-projected onto the surface, and ends after ``stroke_length``, on leaving the region or on
+    reaching a face two primitives share inside the solid (:meth:`Solid.on_boundary`: a pen cannot go there).
     Points get isotropic ``noise_m`` (σ) noise; ``outlier_fraction`` of them are lifted 5–30 mm off the surface.
 
     Returns:
@@ -535,7 +546,7 @@ def simulate_scribbles(
         d = mv / np.maximum(norm, 1e-12)
         d -= np.sum(d * nrm, axis=1, keepdims=True) * nrm
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        alive &= region(q) & (np.abs(solid.sdf(q)) < 1e-5) & (norm[:, 0] > 0.2 * step)
+        alive &= region(q) & (np.abs(solid.sdf(q)) < 1e-5) & solid.on_boundary(q) & (norm[:, 0] > 0.2 * step)
         p = q
         if not alive.any():
             break

@@ -11,11 +11,17 @@ the target frame, as the thesis' "transformation that transforms the scanned poi
      refined by batched trimmed point-to-point ICP in torch against a nearest-model-point lookup grid, ranked
      by a truncated-quadratic score. It needs no normals on the scan, so it also works on sparse pen strokes;
 4. **fine registration** — point-to-plane ICP with exact nearest neighbours: ``"torch"`` (this module, on the
-   chosen device; k-d tree queries on the CPU, chunked ``cdist`` on CUDA) or ``"open3d"``; while the fitness
-   stays below ``min_fitness`` the next-best multistart hypotheses are refined too.
+   chosen device; k-d tree queries on the CPU, chunked ``cdist`` on CUDA) or ``"open3d"``; while the result is
+   not accepted the next-best multistart hypotheses are refined too;
+5. **acceptance** — the fitness gate (``min_fitness``) and, with oriented model normals, the penetration check: a scan
+   of a solid's surface never lies inside the solid, so a pose that puts more than ``max_penetration`` of the scan
+   deep inside the model (:func:`penetration`) is wrong however well the rest fits. It catches the 180° flips of a
+   nearly symmetric part whose mismatched strokes (a cavity, a pocket) end up inside it; lifted-pen outliers and
+   clutter lie outside and do not count. A result that is not accepted is returned with ``accepted=False`` and a
+   ``UserWarning``.
 
-``"auto"`` picks Open3D for both stages when it imports (and falls back to ``multistart`` when the FPFH result's
-fitness is below ``min_fitness``), else ``multistart`` + ``torch``; the result names the path that produced it
+``"auto"`` picks Open3D for both stages when it imports (and falls back to ``multistart`` when the FPFH result is
+not accepted), else ``multistart`` + ``torch``; the result names the path that produced it
 (:attr:`RegistrationResult.path`).
 """
 
@@ -25,6 +31,7 @@ import functools
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +59,7 @@ __all__ = [
     "rotation_grid",
     "icp",
     "global_multistart",
+    "penetration",
     "register",
     "localize",
     "transform_error",
@@ -500,6 +508,9 @@ class RegistrationResult:
         timings: Seconds per stage (``filtration, normals, features, global, fine, total``; Table 5.1).
         n_source: Source points after preprocessing.
         global_score: Score of the global stage (multistart: truncated score, lower = better; Open3D: fitness).
+        penetration: Fraction of those source points deep inside the target (:func:`penetration`; NaN without
+            target normals, whose orientation is then unknown).
+        accepted: ``fitness >= min_fitness`` and ``penetration <= max_penetration`` (where checked).
     """
 
     T_target_source: np.ndarray = field(repr=False)
@@ -509,11 +520,42 @@ class RegistrationResult:
     timings: dict[str, float]
     n_source: int
     global_score: float
+    penetration: float
+    accepted: bool
 
     @property
     def T_source_target(self) -> np.ndarray:
         """The inverse: the target's (model's) pose in the source (scan) frame."""
         return invert_transform(self.T_target_source)
+
+
+def penetration(points, target, target_normals, depth: float, k: int = 8, tree=None) -> float:
+    """Fraction of ``points`` deep inside the solid whose surface samples are ``target`` (outward ``target_normals``).
+
+    A point counts when it is farther than ``depth`` from every target point and behind the tangent plane of each
+    of its ``k`` nearest ones (``(p − t_j)·n_j < 0``), so points off a convex edge or a thin rib, whose nearest
+    samples face different ways, do not.
+
+    Args:
+        points: ``(N, 3)`` in the target's frame.
+        target: ``(M, 3)`` surface samples.
+        target_normals: ``(M, 3)`` outward unit normals.
+        depth: Distance (m) below the surface that counts as inside (:func:`register`: its inlier distance).
+        k: Nearest samples whose planes must all have the point behind them.
+        tree: A ``scipy.spatial.cKDTree`` of ``target`` to reuse.
+    """
+    p = check_cloud(points)
+    t = np.asarray(target, dtype=np.float64)
+    n = np.asarray(target_normals, dtype=np.float64)
+    if n.shape != t.shape:
+        raise ValueError(f"target_normals must have shape {t.shape}, got {n.shape}")
+    if not (math.isfinite(depth) and depth >= 0):
+        raise ValueError(f"depth = {depth!r}: expected a distance >= 0 m")
+    k = max(1, min(int(k), len(t)))
+    d, i = (tree if tree is not None else scipy.spatial.cKDTree(t)).query(p, k, workers=-1)
+    d, i = d.reshape(len(p), k), i.reshape(len(p), k)
+    behind = np.einsum("nkj,nkj->nk", p[:, None, :] - t[i], n[i]) < 0
+    return float(np.mean((d[:, 0] > depth) & behind.all(axis=1)))
 
 
 def _o3d_cloud(points, normals=None):
@@ -565,6 +607,7 @@ def register(
     anchors: int = 0,
     inlier_distance: float | None = None,
     min_fitness: float = 0.9,
+    max_penetration: float | None = 0.02,
     n_refine: int = 4,
     seed=0,
 ) -> RegistrationResult:
@@ -573,7 +616,7 @@ def register(
     Args:
         source: Scan ``(N, 3)`` (any acquisition: pen strokes, depth cameras, scanners).
         target: Model cloud ``(M, 3)`` (dense surface samples of the CAD model).
-        target_normals: Model normals ``(M, 3)``; estimated when ``None``.
+        target_normals: Model normals ``(M, 3)``, outward (then the penetration check runs); estimated when ``None``.
         voxel: Downsampling voxel (m) for the global stage; the fine stage uses ``voxel / 2``.
         global_method: ``"auto"``, ``"open3d"`` (FPFH + RANSAC) or ``"multistart"`` (torch).
         refine: ``"auto"``, ``"open3d"`` or ``"torch"`` (point-to-plane ICP).
@@ -583,9 +626,13 @@ def register(
         n_rotations: Rotation hypotheses of ``multistart``.
         anchors: Extra ``multistart`` translation starts (for cluttered sources), see :func:`global_multistart`.
         inlier_distance: Fitness/RMSE distance (m), default ``voxel``.
-        min_fitness: With ``global_method="auto"`` on Open3D: below this fitness the multistart search is run as
-            well and the better result kept (FPFH needs surface patches; sparse pen strokes often defeat it);
-            with ``multistart``, below it the next of the best global hypotheses are refined too (up to ``n_refine``).
+        min_fitness: The fitness gate of acceptance. A result below it (or failing the penetration check) is not
+            accepted: with ``multistart`` the next of the best global hypotheses are refined too (up to
+            ``n_refine``); with ``global_method="auto"`` on Open3D the multistart search is run as well and the
+            better result kept (FPFH needs surface patches; sparse pen strokes often defeat it).
+        max_penetration: The penetration check of acceptance: most fraction of the scan deeper inside the model
+            than the inlier distance (each point is an inlier, in front of the surface or behind it;
+            :func:`penetration`). ``None``: not checked. Needs ``target_normals``.
         n_refine: Most ``multistart`` hypotheses refined by ICP.
         seed: RANSAC / subset seed.
 
@@ -606,6 +653,8 @@ def register(
         _o3d()
     if not (math.isfinite(voxel) and voxel > 0):
         raise ValueError(f"voxel = {voxel!r}: expected a voxel size > 0 m")
+    if max_penetration is not None and not (math.isfinite(max_penetration) and 0 <= max_penetration <= 1):
+        raise ValueError(f"max_penetration = {max_penetration!r}: expected a fraction in [0, 1] or None")
     t = time.perf_counter()
     if outlier_std is not None:
         src = remove_statistical_outliers(src, 16, outlier_std)[0]
@@ -617,6 +666,7 @@ def register(
         tgt_n = np.asarray(target_normals, dtype=np.float64)
         if tgt_n.shape != tgt.shape:
             raise ValueError(f"target_normals must have shape {tgt.shape}, got {tgt_n.shape}")
+    oriented = tgt_n is not None  # estimated normals have no consistent sign: no penetration check
     tgt_c, tgt_cn = voxel_downsample(tgt, voxel, tgt_n if tgt_n is not None else np.zeros_like(tgt))
     timings["filtration"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -628,7 +678,22 @@ def register(
     tree = scipy.spatial.cKDTree(tgt)
     inl = inlier_distance if inlier_distance is not None else voxel
 
-    def fine(T: np.ndarray, rf: str) -> tuple[np.ndarray, np.ndarray]:
+    def assess(T: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """Nearest-target distances of the fine source points, their penetration, and acceptance."""
+        x = src_fine @ T[:3, :3].T + T[:3, 3]
+        d = tree.query(x, workers=-1)[0]
+        pen = penetration(x, tgt, tgt_n, inl, tree=tree) if oriented else float("nan")
+        ok = (d < inl).mean() >= min_fitness and (max_penetration is None or not oriented or pen <= max_penetration)
+        return d, pen, bool(ok)
+
+    def rank(c) -> tuple[bool, bool, float]:  # accepted first, then passing the penetration check, then fitness
+        return (
+            c[4],
+            not (c[3] > (max_penetration if max_penetration is not None else np.inf)),
+            float((c[2] < inl).mean()),
+        )
+
+    def fine(T: np.ndarray, rf: str) -> np.ndarray:
         if rf == "open3d":
             reg = _o3d().pipelines.registration
             ps, pt = _o3d_cloud(src_fine), _o3d_cloud(tgt, tgt_n)
@@ -639,9 +704,9 @@ def register(
         else:
             for dist in (6 * voxel, 3 * voxel, voxel, voxel / 2):
                 T = icp(src_fine, tgt, tgt_n, T, dist, 60, device=device).T
-        return T, tree.query(src_fine @ T[:3, :3].T + T[:3, 3], workers=-1, distance_upper_bound=inl)[0]
+        return T
 
-    def solve(gm: str, rf: str) -> tuple[np.ndarray, float, np.ndarray]:
+    def solve(gm: str, rf: str) -> tuple[np.ndarray, float, np.ndarray, float, bool]:
         if gm == "open3d":
             T0, gscore = _o3d_global(src_c, src_cn, tgt_c, tgt_cn, voxel, seed, timings)
             cands, scores = T0[None], np.array([gscore])
@@ -654,30 +719,40 @@ def register(
             timings["global"] = timings.get("global", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
         best = None
-        for k in range(min(len(cands), n_refine)):  # refine the next candidate while the fitness stays low
-            T, d = fine(cands[k], rf)
-            if best is None or (d < inl).mean() > (best[2] < inl).mean():
-                best = (T, float(scores[k]), d)
-            if (best[2] < inl).mean() >= min_fitness:
+        for k in range(min(len(cands), n_refine)):  # refine the next candidate while none is accepted
+            T = fine(cands[k], rf)
+            c = (T, float(scores[k]), *assess(T))
+            if best is None or rank(c) > rank(best):
+                best = c
+            if best[4]:
                 break
         timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t
         return best
 
     names = {"open3d": "open3d-fpfh-ransac", "multistart": "multistart"}
-    T, gscore, d = solve(gm, rf)
+    best = solve(gm, rf)
     path = f"{names[gm]}+{'open3d-icp' if rf == 'open3d' else 'torch-icp'}"
-    if global_method == "auto" and gm == "open3d" and float((d < inl).mean()) < min_fitness:
-        T2, g2, d2 = solve("multistart", rf)
+    if global_method == "auto" and gm == "open3d" and not best[4]:
+        other = solve("multistart", rf)
         log.info(
-            "register: open3d fitness %.3f < %.2f, multistart gives %.3f",
-            (d < inl).mean(),
-            min_fitness,
-            (d2 < inl).mean(),
+            "register: open3d result not accepted (fitness %.3f, penetration %.3f), multistart gives %.3f / %.3f",
+            (best[2] < inl).mean(),
+            best[3],
+            (other[2] < inl).mean(),
+            other[3],
         )
-        if (d2 < inl).mean() > (d < inl).mean():
-            T, gscore, d, path = T2, g2, d2, path.replace(names["open3d"], "open3d-fpfh-ransac->multistart")
+        if rank(other) > rank(best):
+            best, path = other, path.replace(names["open3d"], "open3d-fpfh-ransac->multistart")
+    T, gscore, d, pen, accepted = best
     m = d < inl
     timings["total"] = time.perf_counter() - t_start
+    if not accepted:
+        warnings.warn(
+            f"register: result not accepted ({path}): fitness {m.mean():.3f} (gate {min_fitness:g}), "
+            f"{pen:.1%} of the scan inside the model (limit {max_penetration})",
+            UserWarning,
+            stacklevel=2,
+        )
     log.info(
         "register: %s fitness %.3f rmse %.2e m in %.2f s", path, m.mean(), np.sqrt(np.mean(d[m] ** 2)), timings["total"]
     )
@@ -689,6 +764,8 @@ def register(
         timings=timings,
         n_source=len(src_fine),
         global_score=gscore,
+        penetration=pen,
+        accepted=accepted,
     )
 
 

@@ -1,4 +1,5 @@
-"""Smoke runs of ``cfw pbd calibrate-pen | box | localize`` and ``cfw safety calibrate-sensor`` (quick configs)."""
+"""``cfw pbd calibrate-pen | box | localize``, ``cfw safety calibrate-sensor`` and their registered experiments
+(Tables 4.2–4.5, sketch-box, localization, Table 5.1) in their quick profiles."""
 
 from __future__ import annotations
 
@@ -14,7 +15,10 @@ import pytest
 
 from cfw_learn import pbd, resolve_device
 from train import _cmd_pbd as cp
+from train import _cmd_sensor as cs
 from train._command import REGISTRY, RunContext
+from train.cli import main
+from train.experiments import EXPERIMENTS, load
 
 
 def _ctx(tmp_path: Path, name: str) -> RunContext:
@@ -23,24 +27,37 @@ def _ctx(tmp_path: Path, name: str) -> RunContext:
     return RunContext(device=resolve_device("cpu"), out=out, rerun=None, json=False, name=name)
 
 
-def test_commands_registered():
-    assert {"pbd calibrate-pen", "pbd box", "pbd localize", "safety calibrate-sensor"} <= set(REGISTRY)
+def _rows(metrics: dict) -> dict:
+    return {r["quantity"]: r for r in metrics["rows"]}
 
 
-def test_calibrate_pen_quick(tmp_path):
-    md = tmp_path / "RESULTS.md"
-    md.write_text("# Results\n\n## Other section\n\nkept\n")
-    cfg = cp.PenConfig(quick=True, results_md=str(md))
+def test_commands_and_experiments_declared():
+    table = REGISTRY
+    assert {"pbd calibrate-pen", "pbd box", "pbd localize", "safety calibrate-sensor"} <= set(table)
+    names = {"table4.2", "table4.3", "table4.4", "table4.5", "sketch-box", "localization", "table5.1"}
+    assert names <= set(EXPERIMENTS) and all(f"reproduce {n}" in table for n in names)
+    for n in names:
+        assert "quick" in load(n).CONFIG.__dataclass_fields__
+
+
+def test_calibrate_pen_quick_runs_tables_42_to_45(tmp_path):
+    ctx = _ctx(tmp_path, "pbd calibrate-pen")
+    cfg = cp.PenConfig(quick=True)
     cfg.validate()
-    m = cp.calibrate_pen(cfg, _ctx(tmp_path, "pbd calibrate-pen"))
-    assert m["pivot_noise_free_rms_mm"] <= 1e-3
-    assert m["orientation_noise_free"]["after"]["max"] <= 1e-3
-    assert m["orientation_noisy"]["after"]["rms"] <= 1.5
-    assert m["line_pen"]["phase2"]["rms"] < m["line_pen"]["phase1"]["rms"]
-    text = md.read_text()
-    assert "## Other section\n\nkept" in text and cp.SECTION in text and "Table 4.5" in text
-    cp.calibrate_pen(cfg, _ctx(tmp_path, "again"))  # the block is replaced, not duplicated
-    assert md.read_text().count("<!-- issue7:pen begin -->") == 1
+    m = cp.calibrate_pen(cfg, ctx)
+    assert all(m[t]["verdict"] == "pass" for t in ("table4.2", "table4.3", "table4.4", "table4.5")), m
+    assert m["table4.2"]["pivot_noise_free_rms_mm"] <= 1e-3
+    # uncalibrated, the tip-axis error is the mount error itself (the pen's construction)
+    np.testing.assert_allclose(m["table4.3"]["orientation"]["before"]["mean"], cfg.mount_error_deg, atol=1e-6)
+    assert m["table4.3"]["orientation"]["after"]["max"] <= 1e-3
+    assert m["table4.4"]["orientation"]["after"]["rms"] <= 1.5
+    assert m["table4.5"]["line_pen"]["phase2"]["rms"] < m["table4.5"]["line_pen"]["phase1"]["rms"]
+    assert _rows(m["table4.2"])["noise-free residual RMS"]["thesis"] == 1.6788e-4
+    text = ctx.path("tables.md").read_text()
+    assert all(f"## table4.{k}" in text for k in (2, 3, 4, 5)) and "0.0001679" in text
+    saved = json.loads(ctx.path("pen_calibration.json").read_text())
+    np.testing.assert_allclose(np.asarray(saved["T_I_P_point_pen"])[:3, 2], np.asarray(saved["truth_T_I_P"])[:3, 2],
+                               atol=0.03, err_msg="calibrated tip axis (mocap noise) vs truth")  # fmt: skip
 
 
 def test_calibrate_pen_recording(tmp_path):
@@ -52,13 +69,15 @@ def test_calibrate_pen_recording(tmp_path):
     m = cp.calibrate_pen(cp.PenConfig(recording=str(path)), _ctx(tmp_path, "rec"))
     np.testing.assert_allclose(np.asarray(m["T_I_P"])[:3, 2], T_IP[:3, 2], atol=1e-6, err_msg="axis from recording")
     np.testing.assert_allclose(np.asarray(m["T_I_P"])[:3, 3], T_IP[:3, 3], atol=1e-9, err_msg="tip from recording")
+    assert m["condition"] < 20
 
 
 def test_box_quick(tmp_path):
     ctx = _ctx(tmp_path, "pbd box")
     m = cp.box(cp.BoxConfig(quick=True), ctx)
     scene = pbd.load_scene(ctx.path("scene.json"))
-    assert len(scene.boxes) == 1 and m["exact_errors"][0] < 1e-9
+    assert len(scene.boxes) == 1 and m["sketch-box"]["verdict"] == "pass"
+    assert m["sketch-box"]["exact_errors"]["centre_mm"] < 1e-6
     mv = json.loads(ctx.path("moveit_collision_objects.json").read_text())
     np.testing.assert_allclose(mv[0]["primitives"][0]["dimensions"], 1.1 * np.array([0.3, 0.5, 0.4]), atol=1e-12)
     m2 = cp.box(cp.BoxConfig(quick=True, name="b2", scene=str(ctx.path("scene.json"))), _ctx(tmp_path, "b2"))
@@ -67,27 +86,41 @@ def test_box_quick(tmp_path):
 
 def test_localize_quick(tmp_path):
     m = cp.localize(cp.LocalizeConfig(quick=True, methods=("multistart",)), _ctx(tmp_path, "pbd localize"))
-    r = m["kr10_base/multistart"]
+    r = m["localization"]["kr10_base/multistart"]
     assert r["translation_mm"]["max"] <= 2.0 and r["rotation_deg"]["max"] <= 0.5
+    assert r["per_trial"]["accepted"] == [True] and r["wrong_accepted"] == 0
+    assert m["localization"]["verdict"] == "pass"
 
 
 def test_calibrate_sensor_quick(tmp_path):
     ctx = _ctx(tmp_path, "safety calibrate-sensor")
-    m = cp.calibrate_sensor(cp.SensorConfig(quick=True, methods=("multistart",)), ctx)
+    m = cs.calibrate_sensor(cs.SensorConfig(quick=True, methods=("multistart",)), ctx)
     r = m["camera0/multistart"]
-    assert r["translation_mm"] <= 10.0 and r["rotation_deg"] <= 0.5
+    assert r["translation_mm"] <= 10.0 and r["rotation_deg"] <= 0.5 and m["verdict"] == "pass"
     assert "Robot detection" in ctx.path("tables.md").read_text()
+    assert set(json.loads(ctx.path("sensor_extrinsics.json").read_text())) == {"camera0/multistart"}
+
+
+def test_reproduce_table42_quick_writes_report(tmp_path, capsys):
+    assert main(["reproduce", "table4.2", "--quick", "--device", "cpu", "--out", str(tmp_path / "r")]) == 0
+    report = (tmp_path / "r" / "report.md").read_text()
+    assert "§4.2.1, Table 4.2" in report and "Verdict: **pass**" in report
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["verdict"] == "pass"
 
 
 def test_configs_reject_bad_values():
     with pytest.raises(ValueError, match="methods"):
         cp.LocalizeConfig(methods=("icp",)).validate()
     with pytest.raises(ValueError, match="n_cameras"):
-        cp.SensorConfig(n_cameras=5).validate()
+        cs.SensorConfig(n_cameras=5).validate()
     with pytest.raises(ValueError, match="safety_scale"):
         cp.BoxConfig(safety_scale=0.5).validate()
     with pytest.raises(ValueError, match="line_positions"):
         cp.PenConfig(line_positions=12).validate()
+    with pytest.raises(ValueError, match="outlier_fraction"):
+        cp.PenConfig(outlier_fraction=0.6).validate()
+    with pytest.raises(ValueError, match="hole_play_deg"):
+        cp.PenConfig(hole_play_deg=-1.0).validate()
 
 
 def test_cfw_pbd_box_subprocess(tmp_path):

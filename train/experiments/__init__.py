@@ -124,3 +124,10 @@ def load(name: str) -> ModuleType:
 
 # ---------------------------------------------------------------------------- the declared experiments
 # (one line each; keep them in thesis order)
+register("table4.2", "pivot calibration of the point pen (Eq 4.4)", "§4.2.1, Table 4.2", "train.experiments.table4_2")
+register("table4.3", "pen orientation, noise-free (Eq 4.5)", "§4.2.1, Table 4.3", "train.experiments.table4_3")
+register("table4.4", "pen orientation, mocap noise (Eq 4.5)", "§4.2.1, Table 4.4", "train.experiments.table4_4")
+register("table4.5", "two-phase line-pen calibration (Eq 4.6-4.8)", "§4.2.1, Table 4.5", "train.experiments.table4_5")
+register("sketch-box", "obstacle boxes from marked points (Eq 4.10-4.15)", "§4.2.3.2", "train.experiments.sketch_box")
+register("localization", "objects from pen scribbles", "§4.2.3.3 (1.47 ± 1.74 mm)", "train.experiments.localization")
+register("table5.1", "sensor calibration from the robot's cloud", "§5.1.1, Table 5.1", "train.experiments.table5_1")

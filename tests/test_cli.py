@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -108,3 +109,70 @@ def test_groups_listed_and_empty_group_exit_2():
     for g in ("safety", "knife", "tune", "train", "control", "plaster", "bench", "reproduce", "demo", "info"):
         assert g in r.stdout
     assert cfw("plaster").returncode == 2
+
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("numpy", "torch", "warp", "scipy", "mujoco", "cfw_learn", "safety_gpu", "knife_net", "envs", "controllers")
+
+
+def test_help_is_fast_silent_and_imports_no_command():
+    """`cfw --help` and `cfw <group>` read the declared table only: no command module, no torch/Warp, no warning."""
+    cmd = [sys.executable, "-m", "train.cli", "--help"]
+    subprocess.run(cmd, capture_output=True, cwd=ROOT, timeout=60)  # warm the file cache
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+    wall = time.perf_counter() - t0
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert wall <= 3.0, f"cfw --help took {wall:.2f} s (bound 3 s on a loaded CI runner; 1.5 s is the goal)"
+    for g in ("safety", "knife", "pbd", "reproduce", "demo", "info"):
+        assert g in r.stdout
+    probe = (
+        "import sys\nfrom train.cli import main\n"
+        "for argv in (['--help'], ['safety'], ['reproduce', '--help']):\n"
+        "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+        f"print([m for m in {HEAVY!r} if m in sys.modules])\n"
+    )
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout
+    assert "calibrate-sensor" in r.stderr and "table4.2" in r.stdout, "group listings come from the table"
+
+
+def test_declared_table_matches_registry_and_every_command_parses():
+    """Each declared command is registered by its module (and nothing else is registered); each one's parser builds."""
+    import pkgutil
+
+    import train
+    from train._command import REGISTRY
+    from train._declared import declared
+    from train.cli import build_parser
+
+    for m in pkgutil.iter_modules(train.__path__):
+        if m.name.startswith("_cmd_"):
+            __import__(f"train.{m.name}")
+    table = declared()
+    assert set(REGISTRY) == set(table)
+    for name, (module, text) in table.items():
+        assert REGISTRY[name].run.__module__ == f"train.{module}" and REGISTRY[name].help == text
+        args = build_parser(name).parse_args([*name.split(), "--device", "cpu", "--out", "x"])
+        assert args._cmd.name == name and args.device == "cpu"
+
+
+def test_registration_errors():
+    from cfw_learn import Config
+    from train._command import command
+
+    with pytest.raises(TypeError, match="help string lives in train._declared.COMMANDS"):
+        command("pbd box", "a help string", Config)
+    with pytest.raises(ValueError, match="is not declared"):
+        command("pbd nothing", Config)
+    with pytest.raises(ValueError, match="declared in train._cmd_pbd"):
+        command("pbd box", Config)(lambda cfg, ctx: {})
+    r = subprocess.run(
+        [sys.executable, "-m", "train.cli", "pbd", "nothing"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "invalid choice: 'nothing'" in r.stderr

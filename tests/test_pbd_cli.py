@@ -16,7 +16,8 @@ import pytest
 from cfw_learn import pbd, resolve_device
 from train import _cmd_pbd as cp
 from train import _cmd_sensor as cs
-from train._command import REGISTRY, RunContext
+from train._command import RunContext
+from train._declared import declared
 from train.cli import main
 from train.experiments import EXPERIMENTS, load
 
@@ -32,7 +33,7 @@ def _rows(metrics: dict) -> dict:
 
 
 def test_commands_and_experiments_declared():
-    table = REGISTRY
+    table = declared()
     assert {"pbd calibrate-pen", "pbd box", "pbd localize", "safety calibrate-sensor"} <= set(table)
     names = {"table4.2", "table4.3", "table4.4", "table4.5", "sketch-box", "localization", "table5.1"}
     assert names <= set(EXPERIMENTS) and all(f"reproduce {n}" in table for n in names)

@@ -142,8 +142,7 @@ def _time_mujoco_c(cfg: ContactEnvConfig, n: int, steps: int) -> dict:
     return {"worlds": n, "seconds": dt, "env_steps_per_s": n * steps / dt, "threads": nthread, "physics_only": True}
 
 
-@command("bench envs", "env-steps/s: batched analytic and MuJoCo Warp envs vs a Python loop and MuJoCo C",
-         BenchEnvsConfig, add_arguments=_args)  # fmt: skip
+@command("bench envs", BenchEnvsConfig, add_arguments=_args)
 def bench_envs(cfg: BenchEnvsConfig, ctx: RunContext) -> dict:
     """Run the benchmark rows; returns them with the device description."""
     from tqdm.auto import tqdm

@@ -82,7 +82,7 @@ def _step_responses(p: ctl.ContactParams, K_f: float, duration: float, n: int) -
     return t, tr.F_s
 
 
-@command("control stability", "3-mass contact model: root loci, K_f,max per case, step responses", StabilityConfig)
+@command("control stability", StabilityConfig)
 def stability(cfg: StabilityConfig, ctx: RunContext) -> dict:
     """Run the §3.3 analysis; returns K_f,max per case and the §3.3 claims as numbers."""
     n_gains = 60 if cfg.quick else cfg.n_gains
@@ -236,7 +236,7 @@ class ServoConfig(Config):
         check(0 <= self.overshoot < 1, "overshoot", self.overshoot, "a fraction in [0, 1)")
 
 
-@command("control servo", "Table 6.2: joint identification, PD design, drill-tip deviation (Fig 6.11)", ServoConfig)
+@command("control servo", ServoConfig)
 def servo(cfg: ServoConfig, ctx: RunContext) -> dict:
     """Run the §6.2.3 analysis."""
     rng = np.random.default_rng(cfg.seed)
@@ -335,7 +335,7 @@ class DMPConfig(Config):
         )
 
 
-@command("control dmp", "drilling DMP (Eq 4.21-4.23) on a peck-drilling demonstration", DMPConfig)
+@command("control dmp", DMPConfig)
 def dmp(cfg: DMPConfig, ctx: RunContext) -> dict:
     """Fit the drilling DMP and roll it out to the target depths."""
     t, d = ctl.peck_drilling_demo(n=801 if cfg.quick else 2001)

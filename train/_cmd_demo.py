@@ -93,7 +93,6 @@ def _mujoco_check(model, q: np.ndarray, frames: np.ndarray, jac: np.ndarray) -> 
 
 @command(
     "demo",
-    "load the KR10, batched FK/Jacobian on the device, rerun recording",
     DemoConfig,
     default_rerun="demo.rrd",
 )

@@ -40,7 +40,7 @@ def _version(pkg: str) -> str | None:
         return None
 
 
-@command("info", "versions, devices found, Warp kernel cache", InfoConfig)
+@command("info", InfoConfig)
 def info(cfg: InfoConfig, ctx: RunContext) -> dict:
     """Report the environment."""
     import torch

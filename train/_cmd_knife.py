@@ -109,8 +109,7 @@ def _dataset_args(p) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
 
 
-@command("knife make-dataset", "simulated RGB-D knife dataset (target, OOD or pretraining source set)",
-         MakeDatasetConfig, add_arguments=_dataset_args)  # fmt: skip
+@command("knife make-dataset", MakeDatasetConfig, add_arguments=_dataset_args)
 def make_dataset(cfg: MakeDatasetConfig, ctx: RunContext) -> dict:
     """Generate the dataset into the out folder (``meta.json`` last, so an interrupted run is never loadable)."""
     from tqdm.auto import tqdm
@@ -269,8 +268,7 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     return tuple(out)
 
 
-@command("knife pretrain", "train every layer on a broad synthetic source set", KnifeTrainConfig,
-         add_arguments=_train_args)  # fmt: skip
+@command("knife pretrain", KnifeTrainConfig, add_arguments=_train_args)
 def pretrain(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     """Pretrain; writes best.pt/last.pt, config, metrics, loss curve."""
     kn = _knife()
@@ -299,8 +297,7 @@ def _study_run(cfg: KnifeTrainConfig, tcfg, n: int, arm: str, tr, va, out: Path)
     return {"n_samples": n, "method": arm, "epochs": epochs, "batch_size": bs}
 
 
-@command("knife train", "train the estimator (frozen recipe from a pretrained checkpoint, or from scratch)",
-         KnifeTrainConfig, add_arguments=_train_args)  # fmt: skip
+@command("knife train", KnifeTrainConfig, add_arguments=_train_args)
 def train_cmd(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     """One training run, or the transfer-vs-scratch study over ``samples``."""
     from tqdm.auto import tqdm
@@ -381,8 +378,7 @@ def _eval_args(p) -> None:
     p.add_argument("--ood", dest="cfg_ood", default=None, metavar="DIR", help="out-of-distribution dataset folder")
 
 
-@command("knife eval", "MAE/p95/R² of a checkpoint on a split (and an OOD set), predicted-vs-true PNG, predictions.csv",
-         KnifeEvalConfig, add_arguments=_eval_args)  # fmt: skip
+@command("knife eval", KnifeEvalConfig, add_arguments=_eval_args)
 def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
     """Metrics with the issue's keys; ``ood`` nested when an OOD set is given."""
     kn = _knife()
@@ -463,8 +459,7 @@ def eval_table(m: dict) -> str:
     return "\n".join(lines) + f"\n\nTest frames: {m.get('n')}; OOD frames: {n_ood}.\n"
 
 
-@command("knife report", "write the issue-5 results tables into docs/RESULTS.md from finished runs",
-         KnifeReportConfig)  # fmt: skip
+@command("knife report", KnifeReportConfig)
 def report(cfg: KnifeReportConfig, ctx: RunContext) -> dict:
     """Upsert one block per available input."""
     done = []
@@ -540,8 +535,7 @@ def _bench_module():
     return mod
 
 
-@command("knife bench", "estimator latency/throughput (CPU batch 1, CUDA graph, batched) and simulator images/s",
-         KnifeBenchConfig, add_arguments=_bench_args)  # fmt: skip
+@command("knife bench", KnifeBenchConfig, add_arguments=_bench_args)
 def bench(cfg: KnifeBenchConfig, ctx: RunContext) -> dict:
     """Run ``benchmarks/knife.py`` with this command's device and out folder."""
     argv = ["--device", str(ctx.device), "--out", str(ctx.path("bench_knife.json"))]

@@ -87,12 +87,7 @@ def _pen_recording(cfg: PenConfig, ctx: RunContext) -> dict:
     return _tables(ctx, "Virtual-pen calibration of a recording", table, out)
 
 
-@command(
-    "pbd calibrate-pen",
-    "virtual-pen calibration: pivot, orientation, line pen (Tables 4.2-4.5)",
-    PenConfig,
-    add_arguments=_quick_arg,
-)
+@command("pbd calibrate-pen", PenConfig, add_arguments=_quick_arg)
 def calibrate_pen(cfg: PenConfig, ctx: RunContext) -> dict:
     """Tables 4.2–4.5 on simulated recordings (the registered experiments), or calibrate a recording."""
     if cfg.recording:
@@ -145,12 +140,7 @@ class BoxConfig(SketchBoxConfig):
         check(self.scene == "" or Path(self.scene).is_file(), "scene", self.scene, "an existing scene JSON")
 
 
-@command(
-    "pbd box",
-    "obstacle box from 3 (+1) marked points (Eq 4.10-4.15) into a scene JSON + MoveIt export",
-    BoxConfig,
-    add_arguments=_quick_arg,
-)
+@command("pbd box", BoxConfig, add_arguments=_quick_arg)
 def box(cfg: BoxConfig, ctx: RunContext) -> dict:
     """Build the box, add it to the scene, export it; then the simulated exactness / noise check."""
     b = pbd.box_from_points(
@@ -194,12 +184,7 @@ class LocalizeConfig(LocalizationConfig):
         check(self.scan == "" or Path(self.scan).is_file(), "scan", self.scan, "an existing .npy (N, 3) file")
 
 
-@command(
-    "pbd localize",
-    "localize known objects (KR10 base, a mould) from pen-scribble clouds (§4.2.3.3)",
-    LocalizeConfig,
-    add_arguments=_quick_arg,
-)
+@command("pbd localize", LocalizeConfig, add_arguments=_quick_arg)
 def localize(cfg: LocalizeConfig, ctx: RunContext) -> dict:
     """Localize a scan, or run the localization study (§4.2.3.3) on simulated partial scribble scans."""
     if not cfg.scan:

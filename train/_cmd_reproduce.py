@@ -49,7 +49,7 @@ class ListConfig(Config):
     """``cfw reproduce list`` takes no settings."""
 
 
-@command("reproduce list", "the registered thesis experiments (name, thesis reference, title)", ListConfig)
+@command("reproduce list", ListConfig)
 def list_cmd(cfg: ListConfig, ctx: RunContext) -> dict:
     """Print the registry."""
     rows = [{"name": e.name, "thesis": e.thesis, "title": e.title} for e in EXPERIMENTS.values()]
@@ -85,8 +85,7 @@ def _all_args(p: argparse.ArgumentParser) -> None:
                    help="CI-sized profile of every experiment")  # fmt: skip
 
 
-@command("reproduce all", "run every registered experiment; writes report.md (ours vs the thesis, verdicts)",
-         AllConfig, add_arguments=_all_args)  # fmt: skip
+@command("reproduce all", AllConfig, add_arguments=_all_args)
 def all_cmd(cfg: AllConfig, ctx: RunContext) -> dict:
     """Run the experiments one after another, each into ``out/<name>/``, and write ``out/report.md``."""
     names = [n for n in (cfg.only or list(EXPERIMENTS)) if n not in cfg.skip]
@@ -118,8 +117,6 @@ def _quick_args(p: argparse.ArgumentParser) -> None:
 
 
 def _declare(name: str) -> None:
-    e = EXPERIMENTS[name]
-
     def run(cfg: Config, ctx: RunContext) -> dict:
         res, sec = _run_one(name, cfg, ctx)
         atomic_write_text(ctx.path("report.md"), _section(name, res, sec))
@@ -127,7 +124,7 @@ def _declare(name: str) -> None:
         _say(ctx, f"verdict: {res.verdict}")
         return _metrics(res)
 
-    command(f"reproduce {name}", f"{e.thesis}: {e.title}", lambda: load(name).CONFIG, add_arguments=_quick_args)(run)
+    command(f"reproduce {name}", lambda: load(name).CONFIG, add_arguments=_quick_args)(run)
 
 
 for _name in EXPERIMENTS:

@@ -38,7 +38,6 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
 
 @command(
     "safety reproduce",
-    "thesis Table 5.2: stop distance vs speed with the dynamic swept volume (S_d, voxels, sensors)",
     Table52Config,
     add_arguments=_reproduce_args,
     default_rerun="safety.rrd",
@@ -70,8 +69,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--size", dest="cfg_width", type=int, default=None, metavar="W", help="image width (height 3/4 W)")
 
 
-@command("safety bench", "safety-cycle latency: depth on CPU, 2 depth images on GPU (CUDA graph), 1M points",
-         BenchConfig, add_arguments=_bench_args)  # fmt: skip
+@command("safety bench", BenchConfig, add_arguments=_bench_args)
 def bench(cfg: BenchConfig, ctx: RunContext) -> dict:
     """Run the benchmark; writes ``bench.json`` and ``bench.txt``."""
     if cfg.width != 640 and cfg.height == 480:

@@ -37,12 +37,7 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
 
 
-@command(
-    "safety calibrate-sensor",
-    "sensor extrinsics T_S,k from the robot's cloud at q0 (§5.1.1, Table 5.1)",
-    SensorConfig,
-    add_arguments=_args,
-)
+@command("safety calibrate-sensor", SensorConfig, add_arguments=_args)
 def calibrate_sensor(cfg: SensorConfig, ctx: RunContext) -> dict:
     """Calibrate a recorded cloud, or run Table 5.1 on simulated depth cameras; writes ``tables.md``."""
     if cfg.cloud:

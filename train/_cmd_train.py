@@ -164,8 +164,7 @@ def _table(ev: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-@command("train ppo", "SB3 PPO variable-impedance policy on the batched env; --evaluate vs tuned fixed parameters",
-         TrainPPOConfig, add_arguments=_args)  # fmt: skip
+@command("train ppo", TrainPPOConfig, add_arguments=_args)
 def train_ppo(cfg: TrainPPOConfig, ctx: RunContext) -> dict:
     """Train (or load) the policy and optionally evaluate it; returns the metrics."""
     from stable_baselines3 import PPO

@@ -57,7 +57,6 @@ def results_table(tune: dict) -> str:
 
 @command(
     "tune impedance",
-    "grid search + CEM over impedance parameters in thousands of batched worlds; stability map",
     TuneConfig,
     add_arguments=_args,
 )

@@ -1,15 +1,27 @@
-"""The command framework behind ``cfw``: one registry, the common flags, and the run lifecycle.
+"""The command framework behind ``cfw``: registration against the declared table, the common flags, the run lifecycle.
 
-A command module defines a :class:`~cfw_learn.Config` subclass and a function
-``run(cfg, ctx) -> dict`` and registers it::
+**Adding a command** takes one row in the table of :mod:`train._declared` and one decorator in its module:
 
-    @command("safety reproduce", "Table 5.2 experiment", SafetyReproduceConfig)
-    def reproduce(cfg, ctx): ...
-        return {"mean_stop_cm": ...}
+1. a row in :data:`train._declared.COMMANDS`: ``"<group> <cmd>": ("_cmd_<module>", "one-line help")`` (a top-level
+   command has no group; a new group also gets a row in :data:`~train._declared.GROUPS`). That table is all that
+   ``cfw --help`` and ``cfw <group>`` read: they list every command without importing any command module (so they
+   stay fast and print nothing);
+2. in ``train/_cmd_<module>.py``, the run function, a :class:`~cfw_learn.Config` subclass and, optionally, extra
+   flags, registered under the same name::
+
+       @command("safety reproduce", Table52Config, add_arguments=_reproduce_args)
+       def reproduce(cfg, ctx): ...
+           return {"mean_stop_cm": ...}
+
+``cfw <group> <cmd> ...`` imports that one module (:func:`load`), builds its parser and runs it. A command
+registered but not declared (or declared for another module) raises at import, and ``tests/test_cli.py`` imports
+every module and checks the table against the registry both ways. ``cfw reproduce NAME`` rows are not written
+here: they come from the declarations in :mod:`train.experiments` (``register(...)``, one line per experiment).
 
 Every command then takes ``--device``, ``--out DIR`` (default ``runs/<command>/<timestamp>/``),
 ``--json`` (metrics JSON on stdout), ``--rerun FILE.rrd``, ``--config FILE`` and ``--set key=value``;
 the resolved config is saved as ``config.yaml`` and the metrics as ``metrics.json`` in the out dir.
+Nothing heavy is imported at module level here (``cfw_learn`` only inside :func:`execute`).
 """
 
 from __future__ import annotations
@@ -17,29 +29,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import importlib
 import json
 import logging
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from cfw_learn import Config, Device, atomic_write_json, atomic_write_text, resolve_device
+from ._declared import declared
+
+if TYPE_CHECKING:
+    from cfw_learn import Config, Device
 
 log = logging.getLogger("cfw")
-
-GROUPS: dict[str, str] = {
-    "safety": "voxel swept-volume collision detection (safety_gpu)",
-    "knife": "plastering-knife simulator, dataset and estimator (knife_net)",
-    "tune": "batch impedance tuning over many worlds",
-    "train": "training entry points (policies, estimators)",
-    "control": "compliance control, stability analysis, servo models (controllers)",
-    "plaster": "the closed plastering inclination loop",
-    "bench": "side-by-side performance runs",
-    "reproduce": "reproduce the thesis' tables and figures",
-    "pbd": "programming by demonstration: pen calibration, workspace sketching, localization",
-}
 
 
 @dataclasses.dataclass
@@ -67,7 +71,7 @@ class RunContext:
 
 @dataclasses.dataclass
 class Command:
-    """A registered ``cfw`` command."""
+    """A registered ``cfw`` command (its help is its row of :data:`train._declared.COMMANDS`)."""
 
     name: str
     help: str
@@ -82,26 +86,52 @@ REGISTRY: dict[str, Command] = {}
 
 def command(
     name: str,
-    help: str,  # noqa: A002 - argparse vocabulary
     config: type[Config] | Callable[[], type[Config]],
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     default_rerun: str | None = None,
 ):
-    """Register ``run(cfg, ctx) -> metrics`` as ``cfw <name>`` (``name`` is ``"cmd"`` or ``"group cmd"``).
+    """Register ``run(cfg, ctx) -> metrics`` as the declared command ``cfw <name>``.
 
     ``config`` is the config class, or a function returning it (imported only when the command runs).
+
+    Raises:
+        ValueError: ``name`` is not declared in :data:`train._declared.COMMANDS` (or by an experiment), is declared
+            for another module, or is registered twice.
+        TypeError: ``config`` is a string (the help now lives in :data:`train._declared.COMMANDS`).
     """
-    parts = name.split()
-    if len(parts) not in (1, 2) or (len(parts) == 2 and parts[0] not in GROUPS):
-        raise ValueError(f"command name {name!r} must be 'cmd' or '<group> cmd' with a group in {sorted(GROUPS)}")
+    if isinstance(config, str):
+        raise TypeError(
+            f"command({name!r}, {config!r}, ...): the help string lives in train._declared.COMMANDS; "
+            f"declare the command there and register it as command(name, ConfigClass, ...)"
+        )
+    table = declared()
+    if name not in table:
+        raise ValueError(
+            f"command {name!r} is not declared: add a row to train._declared.COMMANDS (name: (module, help))"
+        )
 
     def deco(fn):
+        module = f"train.{table[name][0]}"
+        if fn.__module__ != module:
+            raise ValueError(f"command {name!r} is declared in {module}, registered from {fn.__module__}")
         if name in REGISTRY:
             raise ValueError(f"command {name!r} registered twice")
-        REGISTRY[name] = Command(name, help, config, fn, add_arguments, default_rerun)
+        REGISTRY[name] = Command(name, table[name][1], config, fn, add_arguments, default_rerun)
         return fn
 
     return deco
+
+
+def load(name: str) -> Command:
+    """Import the module that declares ``name`` and return its registered :class:`Command`."""
+    table = declared()
+    if name not in table:
+        raise ValueError(f"unknown command {name!r}; known: {sorted(table)}")
+    module = f"train.{table[name][0]}"
+    importlib.import_module(module)
+    if name not in REGISTRY:
+        raise ValueError(f"{module} is declared to register command {name!r} but does not")
+    return REGISTRY[name]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -135,6 +165,8 @@ def default_out(name: str, root: Path = Path("runs")) -> Path:
 
 def execute(cmd: Command, args: argparse.Namespace) -> int:
     """Resolve config and device, run the command, save config + metrics, report."""
+    from cfw_learn import atomic_write_json, resolve_device
+
     cls = cmd.config if isinstance(cmd.config, type) else cmd.config()
     cfg = cls.load(args.config) if args.config else cls()
     cfg = cfg.override(args.overrides)
@@ -176,6 +208,8 @@ def upsert_results_md(path: str | Path, section: str, tag: str, text: str) -> Pa
 
     ``section`` is a ``## …`` heading line; it is appended when missing. The rest of the file is left as it is.
     """
+    from cfw_learn import atomic_write_text
+
     p = Path(path)
     doc = p.read_text() if p.is_file() else "# Results\n"
     begin, end = f"<!-- {tag} begin -->", f"<!-- {tag} end -->"

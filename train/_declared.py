@@ -1,0 +1,81 @@
+"""The declared ``cfw`` commands: name, module and one-line help of each, read without importing any command module.
+
+``cfw --help`` and ``cfw <group>`` list these rows; ``cfw <group> <cmd>`` imports only that row's module, which
+registers the command with :func:`train._command.command` (see there for how to add one). Keep rows grouped.
+"""
+
+from __future__ import annotations
+
+__all__ = ["COMMANDS", "GROUPS", "declared"]
+
+GROUPS: dict[str, str] = {
+    "safety": "voxel swept-volume collision detection (safety_gpu)",
+    "knife": "plastering-knife simulator, dataset and estimator (knife_net)",
+    "tune": "batch impedance tuning over many worlds",
+    "train": "training entry points (policies, estimators)",
+    "control": "compliance control, stability analysis, servo models (controllers)",
+    "plaster": "the closed plastering inclination loop",
+    "bench": "side-by-side performance runs",
+    "reproduce": "reproduce the thesis' tables and figures",
+    "pbd": "programming by demonstration: pen calibration, workspace sketching, localization",
+}
+
+# name: (module under train/, one-line help); `cfw reproduce NAME` rows come from train.experiments (declared()).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("_cmd_demo", "load the KR10, batched FK/Jacobian on the device, rerun recording"),
+    "info": ("_cmd_info", "versions, devices found, Warp kernel cache"),
+    "bench envs": ("_cmd_bench", "env-steps/s: batched analytic and MuJoCo Warp envs vs a Python loop and MuJoCo C"),
+    "control stability": ("_cmd_control", "3-mass contact model: root loci, K_f,max per case, step responses"),
+    "control servo": ("_cmd_control", "Table 6.2: joint identification, PD design, drill-tip deviation (Fig 6.11)"),
+    "control dmp": ("_cmd_control", "drilling DMP (Eq 4.21-4.23) on a peck-drilling demonstration"),
+    "knife make-dataset": ("_cmd_knife", "simulated RGB-D knife dataset (target, OOD or pretraining source set)"),
+    "knife pretrain": ("_cmd_knife", "train every layer on a broad synthetic source set"),
+    "knife train": ("_cmd_knife", "train the estimator (frozen recipe from a pretrained checkpoint, or from scratch)"),
+    "knife eval": (
+        "_cmd_knife",
+        "MAE/p95/R² of a checkpoint on a split (and an OOD set), predicted-vs-true PNG, predictions.csv",
+    ),
+    "knife report": ("_cmd_knife", "write the issue-5 results tables into docs/RESULTS.md from finished runs"),
+    "knife bench": (
+        "_cmd_knife",
+        "estimator latency/throughput (CPU batch 1, CUDA graph, batched) and simulator images/s",
+    ),
+    "pbd calibrate-pen": ("_cmd_pbd", "virtual-pen calibration: pivot, orientation, line pen (Tables 4.2-4.5)"),
+    "pbd box": ("_cmd_pbd", "obstacle box from 3 (+1) marked points (Eq 4.10-4.15) into a scene JSON + MoveIt export"),
+    "pbd localize": ("_cmd_pbd", "localize known objects (KR10 base, a mould) from pen-scribble clouds (§4.2.3.3)"),
+    "reproduce list": ("_cmd_reproduce", "the registered thesis experiments (name, thesis reference, title)"),
+    "reproduce all": (
+        "_cmd_reproduce",
+        "run every registered experiment; writes report.md (ours vs the thesis, verdicts)",
+    ),
+    "safety reproduce": (
+        "_cmd_safety",
+        "thesis Table 5.2: stop distance vs speed with the dynamic swept volume (S_d, voxels, sensors)",
+    ),
+    "safety bench": (
+        "_cmd_safety",
+        "safety-cycle latency: depth on CPU, 2 depth images on GPU (CUDA graph), 1M points",
+    ),
+    "safety calibrate-sensor": (
+        "_cmd_sensor",
+        "sensor extrinsics T_S,k from the robot's cloud at q0 (§5.1.1, Table 5.1)",
+    ),
+    "train ppo": (
+        "_cmd_train",
+        "SB3 PPO variable-impedance policy on the batched env; --evaluate vs tuned fixed parameters",
+    ),
+    "tune impedance": (
+        "_cmd_tune",
+        "grid search + CEM over impedance parameters in thousands of batched worlds; stability map",
+    ),
+}
+
+
+def declared() -> dict[str, tuple[str, str]]:
+    """Every command, ``name -> (module, help)``: :data:`COMMANDS` plus ``reproduce NAME`` per declared experiment."""
+    from .experiments import EXPERIMENTS  # declarations only: no experiment module is imported
+
+    table = dict(COMMANDS)
+    for e in EXPERIMENTS.values():
+        table[f"reproduce {e.name}"] = ("_cmd_reproduce", f"{e.thesis}: {e.title}")
+    return table

@@ -5,6 +5,9 @@ Programming by demonstration is the subpackage :mod:`cfw_learn.pbd`; rerun/plot 
 Public API only; internals live in ``_``-prefixed modules.
 """
 
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
+
 from ._config import Config, check, check_positive
 from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module
 from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text
@@ -28,7 +31,10 @@ from ._spatial import (
     rpy_to_matrix,
 )
 
-__version__ = "0.1.0"
+try:
+    __version__ = _version("cfw-learn")  # one version: the package metadata (pyproject.toml)
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "ENV_VAR",

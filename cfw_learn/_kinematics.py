@@ -133,7 +133,12 @@ class Kinematics:
         self._mat44, self._vec3 = mat44, vec3
 
     def _init_torch(self) -> None:
-        import pytorch_kinematics as pk
+        try:
+            import pytorch_kinematics as pk
+        except ImportError as e:
+            raise ValueError(
+                "backend='torch' needs pytorch-kinematics: pip install 'cfw-learn[torch-kinematics]' (or use 'warp')"
+            ) from e
 
         # pytorch-kinematics parses origins in the default dtype: parse in float64 so nothing is lost.
         default = torch.get_default_dtype()

@@ -290,6 +290,11 @@ def _facts() -> dict:
     return yaml.safe_load(text)["kr10_r1100_sixx"]
 
 
+def _vec3(v) -> tuple[float, float, float]:
+    x, y, z = map(float, v)
+    return (x, y, z)
+
+
 def load_kr10(tool: str | Tool = "none", ft: FTSensor | None = None) -> RobotModel:
     """The KR10 R1100 sixx from the facts table, with an F/T sensor and an optional tool.
 
@@ -302,9 +307,9 @@ def load_kr10(tool: str | Tool = "none", ft: FTSensor | None = None) -> RobotMod
             j["name"],
             j["parent"],
             j["child"],
-            tuple(map(float, j["origin_xyz"])),
-            tuple(map(float, j["origin_rpy"])),
-            tuple(map(float, j["axis"])),
+            _vec3(j["origin_xyz"]),
+            _vec3(j["origin_rpy"]),
+            _vec3(j["axis"]),
             float(j["lower"]),
             float(j["upper"]),
             float(j["velocity"]),

@@ -93,7 +93,8 @@ def robot_cloud(model: RobotModel, q0, spacing: float = 0.005, floor_z: float | 
                 keep &= _capsule_dist(p, a2, b2, r2) > 1e-9
         if floor_z is not None:
             keep &= p[:, 2] >= floor_z
-        pts.append(p[keep]), nrm.append(u[keep])
+        pts.append(p[keep])
+        nrm.append(u[keep])
     return np.concatenate(pts), np.concatenate(nrm)
 
 

@@ -167,7 +167,7 @@ def execute(cmd: Command, args: argparse.Namespace) -> int:
     """Resolve config and device, run the command, save config + metrics, report."""
     from cfw_learn import atomic_write_json, resolve_device
 
-    cls = cmd.config if isinstance(cmd.config, type) else cmd.config()
+    cls: type[Config] = cmd.config if isinstance(cmd.config, type) else cmd.config()
     cfg = cls.load(args.config) if args.config else cls()
     cfg = cfg.override(args.overrides)
     # Command-specific flags with dest "cfg_<key>" (nested: "cfg_<a>__<b>") override config keys.

@@ -422,14 +422,16 @@ class Solid:
             keep = np.all([o.sdf(p) > tol for o in others], axis=0) if others else np.ones(len(p), bool)
             for c in self.cut:
                 keep &= c.sdf(p) > tol
-            pts.append(p[keep]), nrm.append(n[keep])
+            pts.append(p[keep])
+            nrm.append(n[keep])
         for k, prim in enumerate(self.cut):
             p, n = prim.sample(max(int(prim.area() / spacing**2), 1), rng)
             keep = np.min([a.sdf(p) for a in self.add], axis=0) < -tol
             for j, c in enumerate(self.cut):
                 if j != k:
                     keep &= c.sdf(p) > tol
-            pts.append(p[keep]), nrm.append(-n[keep])
+            pts.append(p[keep])
+            nrm.append(-n[keep])
         return np.concatenate(pts), np.concatenate(nrm)
 
     def on_boundary(self, p, delta: float = 1e-4) -> np.ndarray:

@@ -563,9 +563,9 @@ def line_pen_calibration(
         raise ValueError(f"offset = {offset!r}: expected an integer >= 1 below the {T.shape[1]} positions per line")
     if np.linalg.norm(p2_0 - p1_0) < 1e-4:
         raise ValueError("p1_phase1 and p2_phase1 coincide; expected two tips (master, slave) apart")
-    for name, v in (("alpha", alpha), ("beta", beta), ("baseline_m", baseline_m)):
-        if not (np.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")
+    for name, val in (("alpha", alpha), ("beta", beta), ("baseline_m", baseline_m)):
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"{name} = {val!r}: expected a finite number >= 0")
     if alpha + beta <= 0:
         raise ValueError("alpha + beta must be > 0")
     ref = None
@@ -583,7 +583,8 @@ def line_pen_calibration(
     x, f, nit = _nelder_mead(cost, x0, 1e-3, xatol, 1e-13, maxiter, restarts=4)
     p1_ls, p2_ls = _line_lstsq(T, p1_0, p2_0, offset, reg=1e-6)
     errs, errs_mean = {}, {}
-    for name, (a, b) in {"phase1": (p1_0, p2_0), "phase2": (x[:3], x[3:]), "lstsq": (p1_ls, p2_ls)}.items():
+    tips = {"phase1": (p1_0, p2_0), "phase2": (x[:3], x[3:]), "lstsq": (p1_ls, p2_ls)}
+    for name, (a, b) in tips.items():
         v = _line_dirs(T, a, b)
         m = v.reshape(v.shape[0], -1, 3).mean(1)
         errs_mean[name] = _angle_deg(v, np.broadcast_to(m[:, None, None, :], v.shape)).ravel()

@@ -272,7 +272,8 @@ class _Nearest:
         ds, js = [], []
         for x_c in x.float().split(chunk):
             d, j = torch.cdist(x_c, self.tgt).min(dim=1)
-            ds.append(d), js.append(j)
+            ds.append(d)
+            js.append(j)
         return torch.cat(ds).to(x.dtype), torch.cat(js)
 
 
@@ -713,19 +714,20 @@ def register(
         else:
             timings.setdefault("features", 0.0)
             t = time.perf_counter()
-            cands, scores = global_multistart(
+            found = global_multistart(
                 src_c, tgt_c, voxel, n_rotations, anchors=anchors, device=device, seed=seed, candidates=True
             )
+            cands, scores = np.asarray(found[0]), np.atleast_1d(found[1])
             timings["global"] = timings.get("global", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
-        best = None
-        for k in range(min(len(cands), n_refine)):  # refine the next candidate while none is accepted
-            T = fine(cands[k], rf)
-            c = (T, float(scores[k]), *assess(T))
-            if best is None or rank(c) > rank(best):
-                best = c
+        best = (T1 := fine(cands[0], rf), float(scores[0]), *assess(T1))
+        for k in range(1, min(len(cands), n_refine)):  # refine the next candidate while none is accepted
             if best[4]:
                 break
+            T = fine(cands[k], rf)
+            c = (T, float(scores[k]), *assess(T))
+            if rank(c) > rank(best):
+                best = c
         timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t
         return best
 

@@ -109,7 +109,9 @@ def run(cfg: LocalizationConfig, ctx) -> Result:
             scans.append((T_true, scan))
         for method in cfg.methods:
             g, r = METHODS[method]
-            per = {"translation_mm": [], "rotation_deg": [], "fitness": [], "penetration": [], "accepted": []}
+            per: dict[str, list] = {
+                k: [] for k in ("translation_mm", "rotation_deg", "fitness", "penetration", "accepted")
+            }
             times, paths = [], set()
             for k, (T_true, scan) in enumerate(scans):
                 T, res = localize(
@@ -126,7 +128,8 @@ def run(cfg: LocalizationConfig, ctx) -> Result:
                 et, er = transform_error(T, T_true)
                 for key, v in zip(per, (1e3 * et, er, res.fitness, res.penetration, res.accepted), strict=True):
                     per[key].append(v)
-                times.append(res.timings["total"]), paths.add(res.path)
+                times.append(res.timings["total"])
+                paths.add(res.path)
             t, a, acc = np.array(per["translation_mm"]), np.array(per["rotation_deg"]), np.array(per["accepted"])
             wrong = (t > BAR_MM) | (a > BAR_DEG)
             key = f"{name}/{method}"

@@ -53,7 +53,7 @@ def run(cfg: SketchBoxConfig, ctx) -> Result:
     rng = np.random.default_rng(cfg.seed)
     R, c0, size = rpy_to_matrix(np.array(BOX_RPY)), np.array(BOX_CENTER), np.array(BOX_SIZE)
     pts = [c0 + R @ (np.array(s) * size / 2) for s in ((1, -1, 1), (-1, -1, 1), (-1, 1, 1), (-1, -1, -1))]
-    exact = box_from_points(*pts, safety_scale=1.0)
+    exact = box_from_points(pts[0], pts[1], pts[2], pts[3], safety_scale=1.0)
     exact_err = {
         "centre_mm": 1e3 * float(np.linalg.norm(exact.center - c0)),
         "size_mm": 1e3 * float(np.abs(np.asarray(exact.size) - size).max()),
@@ -61,11 +61,12 @@ def run(cfg: SketchBoxConfig, ctx) -> Result:
     }
     errs: dict[str, list[float]] = {"centre_mm": [], "size_mm": [], "axis_deg": [], "orthonormality": []}
     for _ in range(20 if cfg.quick else cfg.trials):
-        nb = box_from_points(*(p + rng.normal(0, cfg.noise_mm * 1e-3, 3) for p in pts), safety_scale=1.0)
-        errs["centre_mm"].append(1e3 * np.linalg.norm(nb.center - c0))
-        errs["size_mm"].append(1e3 * np.abs(np.asarray(nb.size) - size).max())
+        q = [p + rng.normal(0, cfg.noise_mm * 1e-3, 3) for p in pts]
+        nb = box_from_points(q[0], q[1], q[2], q[3], safety_scale=1.0)
+        errs["centre_mm"].append(1e3 * float(np.linalg.norm(nb.center - c0)))
+        errs["size_mm"].append(1e3 * float(np.abs(np.asarray(nb.size) - size).max()))
         errs["axis_deg"].append(transform_error(nb.T_frame_box, exact.T_frame_box)[1])
-        errs["orthonormality"].append(np.abs(nb.rotation.T @ nb.rotation - np.eye(3)).max())
+        errs["orthonormality"].append(float(np.abs(nb.rotation.T @ nb.rotation - np.eye(3)).max()))
     noisy = {k: error_stats(v) for k, v in errs.items()}
     rows = [
         at_most("right-angle marks: centre error", exact_err["centre_mm"], 1e-6, None, "mm"),

@@ -74,8 +74,11 @@ def run(cfg: Table45Config, ctx) -> Result:
     noise, q = cfg.noise(), cfg.quick
     T1, T2 = line_pen()
     n = 40 if q else cfg.line_pivot_n
-    kw = {"cone_deg": cfg.line_pivot_cone_deg, "spin_deg": 10.0, "slip_m": SLIP_M, "noise": noise, "seed": rng}
-    ph1 = line_pen_phase1(simulate_pivot(T1, n, **kw), simulate_pivot(T2, n, **kw))
+    cone = cfg.line_pivot_cone_deg
+    ph1 = line_pen_phase1(
+        simulate_pivot(T1, n, cone_deg=cone, spin_deg=10.0, slip_m=SLIP_M, noise=noise, seed=rng),
+        simulate_pivot(T2, n, cone_deg=cone, spin_deg=10.0, slip_m=SLIP_M, noise=noise, seed=rng),
+    )
     tool = line_tool(n_lines=2 if q else cfg.line_lines)
     rec = simulate_line_tool(
         T1,

@@ -93,6 +93,20 @@ def test_localize_quick(tmp_path):
     assert m["localization"]["verdict"] == "pass"
 
 
+def test_localize_scan_file(tmp_path):
+    solid = pbd.mould_solid()
+    T_true = pbd.random_pose(3)
+    scan, _ = pbd.simulate_scribbles(solid, T_true, 12, region=lambda p: p[:, 2] > 0.003, outlier_fraction=0.02, seed=4)
+    np.save(tmp_path / "scan.npy", scan)
+    cfg = cp.LocalizeConfig(scan=str(tmp_path / "scan.npy"), objects=("mould",), methods=("multistart",))
+    cfg.validate()
+    ctx = _ctx(tmp_path, "pbd localize scan")
+    m = cp.localize(cfg, ctx)
+    t, a = pbd.transform_error(np.asarray(m["T_scan_object"]), T_true)
+    assert t <= 2e-3 and a <= 0.5 and m["accepted"], (t, a, m["fitness"], m["penetration"])
+    assert json.loads(ctx.path("pose.json").read_text())["path"] == "multistart+torch-icp"
+
+
 def test_calibrate_sensor_quick(tmp_path):
     ctx = _ctx(tmp_path, "safety calibrate-sensor")
     m = cs.calibrate_sensor(cs.SensorConfig(quick=True, methods=("multistart",)), ctx)

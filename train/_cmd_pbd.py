@@ -20,8 +20,8 @@ from cfw_learn import Config, atomic_write_json, atomic_write_text, check, pbd
 
 from ._cmd_reproduce import _metrics, _run_one, _section
 from ._command import RunContext, command
-from .experiments._pbd import METHODS, STATS_HEAD, stats_row
-from .experiments.localization import SOLIDS, LocalizationConfig
+from .experiments._pbd import STATS_HEAD, stats_row
+from .experiments.localization import LocalizationConfig, locate
 from .experiments.sketch_box import SketchBoxConfig
 from .experiments.table4_2 import Table42Config
 from .experiments.table4_3 import Table43Config
@@ -190,19 +190,8 @@ def localize(cfg: LocalizeConfig, ctx: RunContext) -> dict:
     if not cfg.scan:
         metrics, parts = _experiments(ctx, cfg, {"localization": LocalizationConfig})
         return _tables(ctx, "Localization from pen scribbles (§4.2.3.3)", "\n".join(parts), metrics)
-    model, normals = SOLIDS[cfg.objects[0]]().surface(0.002)
-    g, r = METHODS[cfg.methods[0]]
     t0 = time.perf_counter()
-    T, res = pbd.localize(
-        np.load(cfg.scan),
-        model,
-        normals,
-        cfg.voxel,
-        global_method=g,
-        refine=r,
-        device=ctx.device,
-        min_fitness=cfg.min_fitness,
-    )
+    T, res = locate(np.load(cfg.scan), cfg.objects[0], cfg.methods[0], cfg, ctx.device)
     out = {
         "T_scan_object": T,
         "fitness": res.fitness,

@@ -86,13 +86,30 @@ class LocalizationConfig(Config):
 CONFIG = LocalizationConfig
 
 
+def locate(scan, name: str, method: str, cfg: LocalizationConfig, device, seed: int = 0, surface=None):
+    """``(T_scan_object, registration)`` of the known object ``name`` in ``scan`` with ``method``'s path."""
+    model, normals = surface if surface is not None else SOLIDS[name]().surface(0.002, seed=0)
+    g, r = METHODS[method]
+    return localize(
+        scan,
+        model,
+        normals,
+        cfg.voxel,
+        global_method=g,
+        refine=r,
+        device=device,
+        min_fitness=cfg.min_fitness,
+        seed=seed,
+    )
+
+
 def run(cfg: LocalizationConfig, ctx) -> Result:
     """Every object × method on the same scans; rows: errors vs the thesis and the bars, wrong poses accepted."""
     rng = np.random.default_rng(cfg.seed)
     lines, rows, metrics = [], [], {}
     for name in cfg.objects[:1] if cfg.quick else cfg.objects:
         solid = SOLIDS[name]()
-        model, normals = solid.surface(0.002, seed=0)
+        surface = solid.surface(0.002, seed=0)
         scans = []  # the same scans for every method
         for _ in range(1 if cfg.quick else cfg.trials):
             T_true = random_pose(rng)
@@ -108,23 +125,12 @@ def run(cfg: LocalizationConfig, ctx) -> Result:
             )
             scans.append((T_true, scan))
         for method in cfg.methods:
-            g, r = METHODS[method]
             per: dict[str, list] = {
                 k: [] for k in ("translation_mm", "rotation_deg", "fitness", "penetration", "accepted")
             }
             times, paths = [], set()
             for k, (T_true, scan) in enumerate(scans):
-                T, res = localize(
-                    scan,
-                    model,
-                    normals,
-                    cfg.voxel,
-                    global_method=g,
-                    refine=r,
-                    device=ctx.device,
-                    min_fitness=cfg.min_fitness,
-                    seed=k,
-                )
+                T, res = locate(scan, name, method, cfg, ctx.device, seed=k, surface=surface)
                 et, er = transform_error(T, T_true)
                 for key, v in zip(per, (1e3 * et, er, res.fitness, res.penetration, res.accepted), strict=True):
                     per[key].append(v)

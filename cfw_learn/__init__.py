@@ -1,68 +1,18 @@
-"""cfw_learn — the core: device selection, the KR10 model, batched kinematics, SE(3) helpers.
+"""cfw_learn — the core: device selection, the KR10 model, batched kinematics, SE(3) helpers, config and io.
+
+Programming by demonstration is the subpackage :mod:`cfw_learn.pbd`; rerun/plot helpers are :mod:`cfw_learn.viz`.
 
 Public API only; internals live in ``_``-prefixed modules.
 """
+
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 from ._config import Config, check, check_positive
 from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module
 from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from ._kinematics import Kinematics
-from ._mocap_sim import (
-    HoleRecording,
-    LineTool,
-    MocapNoise,
-    Primitive,
-    Solid,
-    hole_tool,
-    kr10_base_solid,
-    line_pen,
-    line_tool,
-    mould_solid,
-    perturb_poses,
-    point_pen,
-    random_pose,
-    robot_cloud,
-    simulate_holes,
-    simulate_line_tool,
-    simulate_pivot,
-    simulate_scribbles,
-)
 from ._model import FRAMES, LINKS, TOOLS, Capsule, FTSensor, Inertial, Joint, RobotModel, Tool, load_kr10
-from ._pen import (
-    LinePenResult,
-    OrientationResult,
-    PivotResult,
-    error_stats,
-    line_pen_calibration,
-    line_pen_phase1,
-    orientation_calibration,
-    pivot_calibration,
-    pivot_lstsq,
-    tip_points,
-    tip_poses,
-)
-from ._registration import (
-    ICPResult,
-    RegistrationResult,
-    SensorCalibration,
-    calibrate_sensor,
-    check_cloud,
-    depth_to_points,
-    estimate_normals,
-    euclidean_clusters,
-    global_multistart,
-    icp,
-    localize,
-    open3d_available,
-    register,
-    remove_planar_patches,
-    remove_statistical_outliers,
-    rotation_grid,
-    segment_plane,
-    transform_error,
-    voxel_downsample,
-)
-from ._sketch import SCENE_FORMAT, Scene, SketchBox, box_from_points, load_scene, save_scene
 from ._spatial import (
     as_tensor,
     axis_angle_to_matrix,
@@ -81,7 +31,10 @@ from ._spatial import (
     rpy_to_matrix,
 )
 
-__version__ = "0.1.0"
+try:
+    __version__ = _version("cfw-learn")  # one version: the package metadata (pyproject.toml)
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "ENV_VAR",
@@ -121,58 +74,4 @@ __all__ = [
     "resolve_device",
     "rpy_to_matrix",
     "warp_module",
-    "HoleRecording",
-    "ICPResult",
-    "LinePenResult",
-    "LineTool",
-    "MocapNoise",
-    "OrientationResult",
-    "PivotResult",
-    "Primitive",
-    "RegistrationResult",
-    "SCENE_FORMAT",
-    "Scene",
-    "SensorCalibration",
-    "SketchBox",
-    "Solid",
-    "box_from_points",
-    "calibrate_sensor",
-    "check_cloud",
-    "depth_to_points",
-    "error_stats",
-    "estimate_normals",
-    "euclidean_clusters",
-    "global_multistart",
-    "hole_tool",
-    "icp",
-    "kr10_base_solid",
-    "line_pen",
-    "line_pen_calibration",
-    "line_pen_phase1",
-    "line_tool",
-    "load_scene",
-    "localize",
-    "mould_solid",
-    "open3d_available",
-    "orientation_calibration",
-    "perturb_poses",
-    "pivot_calibration",
-    "pivot_lstsq",
-    "point_pen",
-    "random_pose",
-    "register",
-    "remove_planar_patches",
-    "remove_statistical_outliers",
-    "robot_cloud",
-    "rotation_grid",
-    "save_scene",
-    "segment_plane",
-    "simulate_holes",
-    "simulate_line_tool",
-    "simulate_pivot",
-    "simulate_scribbles",
-    "tip_points",
-    "tip_poses",
-    "transform_error",
-    "voxel_downsample",
 ]

@@ -90,8 +90,7 @@ def _dataset_args(p) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None, help="smoke run")
 
 
-@command("knife make-dataset", "simulated RGB-D knife dataset of a stream profile (target, family, OOD families)",
-         MakeDatasetConfig, add_arguments=_dataset_args)  # fmt: skip
+@command("knife make-dataset", MakeDatasetConfig, add_arguments=_dataset_args)
 def make_dataset(cfg: MakeDatasetConfig, ctx: RunContext) -> dict:
     """Render the set into the out folder (``meta.json`` last, so an interrupted run is never loadable)."""
     kn = _knife()
@@ -216,8 +215,7 @@ def _load(cfg: KnifeTrainConfig, *splits: str) -> tuple:
     return tuple(out)
 
 
-@command("knife pretrain", "train every layer on a broad synthetic source set", KnifeTrainConfig,
-         add_arguments=_train_args)  # fmt: skip
+@command("knife pretrain", KnifeTrainConfig, add_arguments=_train_args)
 def pretrain(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     """Pretrain; writes best.pt/last.pt, config, metrics, loss curve."""
     kn = _knife()
@@ -246,8 +244,7 @@ def _study_run(cfg: KnifeTrainConfig, tcfg, n: int, arm: str, tr, va, out: Path)
     return {"n_samples": n, "method": arm, "epochs": epochs, "batch_size": bs}
 
 
-@command("knife train", "train the estimator (frozen recipe from a pretrained checkpoint, or from scratch)",
-         KnifeTrainConfig, add_arguments=_train_args)  # fmt: skip
+@command("knife train", KnifeTrainConfig, add_arguments=_train_args)
 def train_cmd(cfg: KnifeTrainConfig, ctx: RunContext) -> dict:
     """One training run, or the transfer-vs-scratch study over ``samples``."""
     from tqdm.auto import tqdm
@@ -350,8 +347,7 @@ def _eval_args(p) -> None:
                    help="out-of-distribution dataset folders (one per factor family)")  # fmt: skip
 
 
-@command("knife eval", "MAE/p95/R² of a checkpoint on a split and per OOD family, predicted-vs-true PNGs, "
-         "predictions.csv", KnifeEvalConfig, add_arguments=_eval_args)  # fmt: skip
+@command("knife eval", KnifeEvalConfig, add_arguments=_eval_args)
 def eval_cmd(cfg: KnifeEvalConfig, ctx: RunContext) -> dict:
     """Metrics with the issue's keys; one nested entry per OOD set, ``ood_ratio`` per family; prints the table."""
     import sys
@@ -436,8 +432,7 @@ def _bench_module():
     return mod
 
 
-@command("knife bench", "estimator latency/throughput (CPU batch 1, CUDA graph, batched) and simulator images/s",
-         KnifeBenchConfig, add_arguments=_bench_args)  # fmt: skip
+@command("knife bench", KnifeBenchConfig, add_arguments=_bench_args)
 def bench(cfg: KnifeBenchConfig, ctx: RunContext) -> dict:
     """Run ``benchmarks/knife.py`` with this command's device and out folder."""
     argv = ["--device", str(ctx.device), "--out", str(ctx.path("bench_knife.json"))]

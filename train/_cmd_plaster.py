@@ -35,8 +35,7 @@ def _run_config():
     return _x().PlasterRunConfig
 
 
-@command("plaster run", "the inclination loop on a stepped surface per mode (cnn, oracle, truth, open loop): "
-         "Fig 6.19/6.20 PNGs, per-world metrics", _run_config, add_arguments=_quick, default_rerun=None)  # fmt: skip
+@command("plaster run", _run_config, add_arguments=_quick)
 def run(cfg: Any, ctx: RunContext) -> dict:
     """Run the modes; print the comparison table."""
     res = _x().run(cfg, ctx)
@@ -68,8 +67,7 @@ class IdentifyConfig(Config):
         check(1.5 <= self.seconds <= 30.0, "seconds", self.seconds, "in [1.5, 30] s")
 
 
-@command("plaster identify", "fit G(s) = K / (a2 s^2 + a1 s + 1) to the inner inclination loop (Eq 6.18)",
-         IdentifyConfig)  # fmt: skip
+@command("plaster identify", IdentifyConfig)
 def identify(cfg: IdentifyConfig, ctx: RunContext) -> dict:
     """Fit and report next to the thesis's 1.63 / 15.25 rad/s / 0.79."""
     r = _x().identify(cfg.cell, ctx.device, cfg.step_deg, cfg.seconds)
@@ -123,8 +121,7 @@ class DesignConfig(Config):
         self.cell = _cell(self.cell)
 
 
-@command("plaster design", "PI gains by pole placement on the identified inner loop (Eq 6.18 form + latency)",
-         DesignConfig)  # fmt: skip
+@command("plaster design", DesignConfig)
 def design(cfg: DesignConfig, ctx: RunContext) -> dict:
     """Design; prints the gains to put into ``cell.kp`` / ``cell.ki``."""
     plant = cfg.plant or _x().identify(cfg.cell, ctx.device)
@@ -152,7 +149,7 @@ class PlasterBenchConfig(Config):
     graph: bool = True
 
 
-@command("plaster bench", "simulated world-seconds per second (oracle / cnn, batch sizes)", PlasterBenchConfig)
+@command("plaster bench", PlasterBenchConfig)
 def bench(cfg: PlasterBenchConfig, ctx: RunContext) -> dict:
     """Time the rows; write ``plaster_bench.json``."""
     rows = _x().bench(ctx.device, cfg.modes, cfg.worlds, cfg.seconds, cfg.checkpoint, cfg.graph)

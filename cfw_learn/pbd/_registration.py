@@ -1,4 +1,4 @@
-"""Registration of known objects and sensor calibration (thesis §4.2.3.3 and §5.1.1), acquisition-agnostic.
+"""Registration of a scan to a known model (thesis §4.2.3.3; also behind ``safety_gpu.calibrate_sensor``, §5.1.1).
 
 Pipeline of :func:`register` (scan = *source*, known model = *target*; the result maps source points into
 the target frame, as the thesis' "transformation that transforms the scanned point cloud to the known model"):
@@ -11,18 +11,18 @@ the target frame, as the thesis' "transformation that transforms the scanned poi
      refined by batched trimmed point-to-point ICP in torch against a nearest-model-point lookup grid, ranked
      by a truncated-quadratic score. It needs no normals on the scan, so it also works on sparse pen strokes;
 4. **fine registration** — point-to-plane ICP with exact nearest neighbours: ``"torch"`` (this module, on the
-   chosen device; k-d tree queries on the CPU, chunked ``cdist`` on CUDA) or ``"open3d"``; while the fitness
-   stays below ``min_fitness`` the next-best multistart hypotheses are refined too.
+   chosen device; k-d tree queries on the CPU, chunked ``cdist`` on CUDA) or ``"open3d"``; while the result is
+   not accepted the next-best multistart hypotheses are refined too;
+5. **acceptance** — the fitness gate (``min_fitness``) and, with oriented model normals, the penetration check: a scan
+   of a solid's surface never lies inside the solid, so a pose that puts more than ``max_penetration`` of the scan
+   deep inside the model (:func:`penetration`) is wrong however well the rest fits. It catches the 180° flips of a
+   nearly symmetric part whose mismatched strokes (a cavity, a pocket) end up inside it; lifted-pen outliers and
+   clutter lie outside and do not count. A result that is not accepted is returned with ``accepted=False`` and a
+   ``UserWarning``.
 
-``"auto"`` picks Open3D for both stages when it imports (and falls back to ``multistart`` when the FPFH result's
-fitness is below ``min_fitness``), else ``multistart`` + ``torch``; the result names the path that produced it
+``"auto"`` picks Open3D for both stages when it imports (and falls back to ``multistart`` when the FPFH result is
+not accepted), else ``multistart`` + ``torch``; the result names the path that produced it
 (:attr:`RegistrationResult.path`).
-
-**Sensor calibration** (:func:`calibrate_sensor`): the robot's cloud at a known ``q0`` is synthesized from the
-model's capsules (:func:`robot_cloud`: links, F/T sensor, tool; union surface only, nothing below the floor),
-the sensor's cloud is cut to a range (the thesis' "cutoff"), large flat patches (floor, walls, box faces) are
-removed, and the rest is registered to the synthetic cloud: ``T_S,k = T_base_sensor``. Stage timings follow
-Table 5.1.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import functools
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,20 +40,16 @@ import scipy.sparse.csgraph
 import scipy.spatial
 import torch
 
-from ._device import resolve_device
-from ._mocap_sim import robot_cloud
-from ._model import RobotModel
-from ._spatial import axis_angle_to_matrix, invert_transform, matrix_to_axis_angle, quat_to_matrix
+from .._device import resolve_device
+from .._spatial import axis_angle_to_matrix, invert_transform, matrix_to_axis_angle, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "RegistrationResult",
     "ICPResult",
-    "SensorCalibration",
     "open3d_available",
     "check_cloud",
-    "depth_to_points",
     "remove_statistical_outliers",
     "voxel_downsample",
     "estimate_normals",
@@ -62,10 +59,9 @@ __all__ = [
     "rotation_grid",
     "icp",
     "global_multistart",
+    "penetration",
     "register",
     "localize",
-    "robot_cloud",
-    "calibrate_sensor",
     "transform_error",
 ]
 
@@ -111,23 +107,6 @@ def check_cloud(points, name: str = "points", min_points: int = 1) -> np.ndarray
         what = "is empty" if len(p) == 0 else f"has {len(p)} finite points"
         raise ValueError(f"{name} {what}; expected a (N, 3) cloud with at least {min_points} finite points")
     return p
-
-
-def depth_to_points(depth, intrinsics, max_range: float | None = None) -> np.ndarray:
-    """Back-project a z-depth image ``(H, W)`` (m; 0/NaN = no return) to sensor-frame points ``(n, 3)``.
-
-    ``intrinsics``: ``(fx, fy, cx, cy)`` or an object with those attributes (OpenCV pinhole, pixel centres at
-    integer coordinates). Pixels beyond ``max_range`` (z) are cut off.
-    """
-    d = np.asarray(depth.numpy() if hasattr(depth, "numpy") else depth, dtype=np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"depth must be a (H, W) image, got shape {d.shape}")
-    fx, fy, cx, cy = (
-        (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy) if hasattr(intrinsics, "fx") else intrinsics
-    )
-    v, u = np.nonzero(np.isfinite(d) & (d > 0) & (d <= (max_range if max_range is not None else np.inf)))
-    z = d[v, u]
-    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1)
 
 
 def remove_statistical_outliers(points, k: int = 16, std_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +272,8 @@ class _Nearest:
         ds, js = [], []
         for x_c in x.float().split(chunk):
             d, j = torch.cdist(x_c, self.tgt).min(dim=1)
-            ds.append(d), js.append(j)
+            ds.append(d)
+            js.append(j)
         return torch.cat(ds).to(x.dtype), torch.cat(js)
 
 
@@ -529,6 +509,9 @@ class RegistrationResult:
         timings: Seconds per stage (``filtration, normals, features, global, fine, total``; Table 5.1).
         n_source: Source points after preprocessing.
         global_score: Score of the global stage (multistart: truncated score, lower = better; Open3D: fitness).
+        penetration: Fraction of those source points deep inside the target (:func:`penetration`; NaN without
+            target normals, whose orientation is then unknown).
+        accepted: ``fitness >= min_fitness`` and ``penetration <= max_penetration`` (where checked).
     """
 
     T_target_source: np.ndarray = field(repr=False)
@@ -538,11 +521,42 @@ class RegistrationResult:
     timings: dict[str, float]
     n_source: int
     global_score: float
+    penetration: float
+    accepted: bool
 
     @property
     def T_source_target(self) -> np.ndarray:
         """The inverse: the target's (model's) pose in the source (scan) frame."""
         return invert_transform(self.T_target_source)
+
+
+def penetration(points, target, target_normals, depth: float, k: int = 8, tree=None) -> float:
+    """Fraction of ``points`` deep inside the solid whose surface samples are ``target`` (outward ``target_normals``).
+
+    A point counts when it is farther than ``depth`` from every target point and behind the tangent plane of each
+    of its ``k`` nearest ones (``(p − t_j)·n_j < 0``), so points off a convex edge or a thin rib, whose nearest
+    samples face different ways, do not.
+
+    Args:
+        points: ``(N, 3)`` in the target's frame.
+        target: ``(M, 3)`` surface samples.
+        target_normals: ``(M, 3)`` outward unit normals.
+        depth: Distance (m) below the surface that counts as inside (:func:`register`: its inlier distance).
+        k: Nearest samples whose planes must all have the point behind them.
+        tree: A ``scipy.spatial.cKDTree`` of ``target`` to reuse.
+    """
+    p = check_cloud(points)
+    t = np.asarray(target, dtype=np.float64)
+    n = np.asarray(target_normals, dtype=np.float64)
+    if n.shape != t.shape:
+        raise ValueError(f"target_normals must have shape {t.shape}, got {n.shape}")
+    if not (math.isfinite(depth) and depth >= 0):
+        raise ValueError(f"depth = {depth!r}: expected a distance >= 0 m")
+    k = max(1, min(int(k), len(t)))
+    d, i = (tree if tree is not None else scipy.spatial.cKDTree(t)).query(p, k, workers=-1)
+    d, i = d.reshape(len(p), k), i.reshape(len(p), k)
+    behind = np.einsum("nkj,nkj->nk", p[:, None, :] - t[i], n[i]) < 0
+    return float(np.mean((d[:, 0] > depth) & behind.all(axis=1)))
 
 
 def _o3d_cloud(points, normals=None):
@@ -594,6 +608,7 @@ def register(
     anchors: int = 0,
     inlier_distance: float | None = None,
     min_fitness: float = 0.9,
+    max_penetration: float | None = 0.02,
     n_refine: int = 4,
     seed=0,
 ) -> RegistrationResult:
@@ -602,7 +617,7 @@ def register(
     Args:
         source: Scan ``(N, 3)`` (any acquisition: pen strokes, depth cameras, scanners).
         target: Model cloud ``(M, 3)`` (dense surface samples of the CAD model).
-        target_normals: Model normals ``(M, 3)``; estimated when ``None``.
+        target_normals: Model normals ``(M, 3)``, outward (then the penetration check runs); estimated when ``None``.
         voxel: Downsampling voxel (m) for the global stage; the fine stage uses ``voxel / 2``.
         global_method: ``"auto"``, ``"open3d"`` (FPFH + RANSAC) or ``"multistart"`` (torch).
         refine: ``"auto"``, ``"open3d"`` or ``"torch"`` (point-to-plane ICP).
@@ -612,9 +627,13 @@ def register(
         n_rotations: Rotation hypotheses of ``multistart``.
         anchors: Extra ``multistart`` translation starts (for cluttered sources), see :func:`global_multistart`.
         inlier_distance: Fitness/RMSE distance (m), default ``voxel``.
-        min_fitness: With ``global_method="auto"`` on Open3D: below this fitness the multistart search is run as
-            well and the better result kept (FPFH needs surface patches; sparse pen strokes often defeat it);
-            with ``multistart``, below it the next of the best global hypotheses are refined too (up to ``n_refine``).
+        min_fitness: The fitness gate of acceptance. A result below it (or failing the penetration check) is not
+            accepted: with ``multistart`` the next of the best global hypotheses are refined too (up to
+            ``n_refine``); with ``global_method="auto"`` on Open3D the multistart search is run as well and the
+            better result kept (FPFH needs surface patches; sparse pen strokes often defeat it).
+        max_penetration: The penetration check of acceptance: most fraction of the scan deeper inside the model
+            than the inlier distance (each point is an inlier, in front of the surface or behind it;
+            :func:`penetration`). ``None``: not checked. Needs ``target_normals``.
         n_refine: Most ``multistart`` hypotheses refined by ICP.
         seed: RANSAC / subset seed.
 
@@ -635,6 +654,8 @@ def register(
         _o3d()
     if not (math.isfinite(voxel) and voxel > 0):
         raise ValueError(f"voxel = {voxel!r}: expected a voxel size > 0 m")
+    if max_penetration is not None and not (math.isfinite(max_penetration) and 0 <= max_penetration <= 1):
+        raise ValueError(f"max_penetration = {max_penetration!r}: expected a fraction in [0, 1] or None")
     t = time.perf_counter()
     if outlier_std is not None:
         src = remove_statistical_outliers(src, 16, outlier_std)[0]
@@ -646,6 +667,7 @@ def register(
         tgt_n = np.asarray(target_normals, dtype=np.float64)
         if tgt_n.shape != tgt.shape:
             raise ValueError(f"target_normals must have shape {tgt.shape}, got {tgt_n.shape}")
+    oriented = tgt_n is not None  # estimated normals have no consistent sign: no penetration check
     tgt_c, tgt_cn = voxel_downsample(tgt, voxel, tgt_n if tgt_n is not None else np.zeros_like(tgt))
     timings["filtration"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -657,7 +679,22 @@ def register(
     tree = scipy.spatial.cKDTree(tgt)
     inl = inlier_distance if inlier_distance is not None else voxel
 
-    def fine(T: np.ndarray, rf: str) -> tuple[np.ndarray, np.ndarray]:
+    def assess(T: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """Nearest-target distances of the fine source points, their penetration, and acceptance."""
+        x = src_fine @ T[:3, :3].T + T[:3, 3]
+        d = tree.query(x, workers=-1)[0]
+        pen = penetration(x, tgt, tgt_n, inl, tree=tree) if oriented else float("nan")
+        ok = (d < inl).mean() >= min_fitness and (max_penetration is None or not oriented or pen <= max_penetration)
+        return d, pen, bool(ok)
+
+    def rank(c) -> tuple[bool, bool, float]:  # accepted first, then passing the penetration check, then fitness
+        return (
+            c[4],
+            not (c[3] > (max_penetration if max_penetration is not None else np.inf)),
+            float((c[2] < inl).mean()),
+        )
+
+    def fine(T: np.ndarray, rf: str) -> np.ndarray:
         if rf == "open3d":
             reg = _o3d().pipelines.registration
             ps, pt = _o3d_cloud(src_fine), _o3d_cloud(tgt, tgt_n)
@@ -668,45 +705,56 @@ def register(
         else:
             for dist in (6 * voxel, 3 * voxel, voxel, voxel / 2):
                 T = icp(src_fine, tgt, tgt_n, T, dist, 60, device=device).T
-        return T, tree.query(src_fine @ T[:3, :3].T + T[:3, 3], workers=-1, distance_upper_bound=inl)[0]
+        return T
 
-    def solve(gm: str, rf: str) -> tuple[np.ndarray, float, np.ndarray]:
+    def solve(gm: str, rf: str) -> tuple[np.ndarray, float, np.ndarray, float, bool]:
         if gm == "open3d":
             T0, gscore = _o3d_global(src_c, src_cn, tgt_c, tgt_cn, voxel, seed, timings)
             cands, scores = T0[None], np.array([gscore])
         else:
             timings.setdefault("features", 0.0)
             t = time.perf_counter()
-            cands, scores = global_multistart(
+            found = global_multistart(
                 src_c, tgt_c, voxel, n_rotations, anchors=anchors, device=device, seed=seed, candidates=True
             )
+            cands, scores = np.asarray(found[0]), np.atleast_1d(found[1])
             timings["global"] = timings.get("global", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
-        best = None
-        for k in range(min(len(cands), n_refine)):  # refine the next candidate while the fitness stays low
-            T, d = fine(cands[k], rf)
-            if best is None or (d < inl).mean() > (best[2] < inl).mean():
-                best = (T, float(scores[k]), d)
-            if (best[2] < inl).mean() >= min_fitness:
+        best = (T1 := fine(cands[0], rf), float(scores[0]), *assess(T1))
+        for k in range(1, min(len(cands), n_refine)):  # refine the next candidate while none is accepted
+            if best[4]:
                 break
+            T = fine(cands[k], rf)
+            c = (T, float(scores[k]), *assess(T))
+            if rank(c) > rank(best):
+                best = c
         timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t
         return best
 
     names = {"open3d": "open3d-fpfh-ransac", "multistart": "multistart"}
-    T, gscore, d = solve(gm, rf)
+    best = solve(gm, rf)
     path = f"{names[gm]}+{'open3d-icp' if rf == 'open3d' else 'torch-icp'}"
-    if global_method == "auto" and gm == "open3d" and float((d < inl).mean()) < min_fitness:
-        T2, g2, d2 = solve("multistart", rf)
+    if global_method == "auto" and gm == "open3d" and not best[4]:
+        other = solve("multistart", rf)
         log.info(
-            "register: open3d fitness %.3f < %.2f, multistart gives %.3f",
-            (d < inl).mean(),
-            min_fitness,
-            (d2 < inl).mean(),
+            "register: open3d result not accepted (fitness %.3f, penetration %.3f), multistart gives %.3f / %.3f",
+            (best[2] < inl).mean(),
+            best[3],
+            (other[2] < inl).mean(),
+            other[3],
         )
-        if (d2 < inl).mean() > (d < inl).mean():
-            T, gscore, d, path = T2, g2, d2, path.replace(names["open3d"], "open3d-fpfh-ransac->multistart")
+        if rank(other) > rank(best):
+            best, path = other, path.replace(names["open3d"], "open3d-fpfh-ransac->multistart")
+    T, gscore, d, pen, accepted = best
     m = d < inl
     timings["total"] = time.perf_counter() - t_start
+    if not accepted:
+        warnings.warn(
+            f"register: result not accepted ({path}): fitness {m.mean():.3f} (gate {min_fitness:g}), "
+            f"{pen:.1%} of the scan inside the model (limit {max_penetration})",
+            UserWarning,
+            stacklevel=2,
+        )
     log.info(
         "register: %s fitness %.3f rmse %.2e m in %.2f s", path, m.mean(), np.sqrt(np.mean(d[m] ** 2)), timings["total"]
     )
@@ -718,6 +766,8 @@ def register(
         timings=timings,
         n_source=len(src_fine),
         global_score=gscore,
+        penetration=pen,
+        accepted=accepted,
     )
 
 
@@ -727,69 +777,3 @@ def localize(
     """Pose ``T_scan_model`` of a known object in the scan's frame (e.g. the mocap frame), and the registration."""
     res = register(scan, model_points, model_normals, voxel=voxel, **kwargs)
     return res.T_source_target, res
-
-
-# --------------------------------------------------------------------------------------------- sensor
-@dataclass(frozen=True)
-class SensorCalibration:
-    """Sensor extrinsics from :func:`calibrate_sensor`: ``T_base_sensor`` (= ``T_S,k``), the registration, timings."""
-
-    T_base_sensor: np.ndarray = field(repr=False)
-    registration: RegistrationResult
-    timings: dict[str, float]
-
-
-def calibrate_sensor(
-    cloud,
-    model: RobotModel,
-    q0,
-    voxel: float = 0.01,
-    max_range: float | None = 4.0,
-    remove_planes: bool = True,
-    plane_min_width: float = 0.25,
-    anchors: int = 8,
-    model_spacing: float = 0.005,
-    **kwargs,
-) -> SensorCalibration:
-    """Sensor calibration of §5.1.1: register the sensor's cloud of the robot at ``q0`` to the synthetic robot cloud.
-
-    Stages (Table 5.1): *cutoff* — drop points beyond ``max_range`` and large flat patches (floor, walls, tables,
-    box faces: :func:`remove_planar_patches`, ``voxel`` threshold, ``plane_min_width`` wide); *robot detection* —
-    the global stage of :func:`register` on what remains (clutter is handled by the trimmed scores and the extra
-    ``anchors``); *fine tuning* — point-to-plane ICP.
-
-    Args:
-        cloud: The sensor's points ``(N, 3)`` in its own frame (e.g. :func:`depth_to_points` of a depth image).
-        model: The robot model.
-        q0: The known joint vector at capture time ``(6,)``.
-        voxel: Global-stage voxel (m).
-        max_range: Cutoff distance from the sensor (m; ``None`` = none).
-        remove_planes: Remove flat patches at least ``plane_min_width`` (m) wide in both directions.
-        plane_min_width: See ``remove_planes`` (the widest flat strip a capsule link yields is ~0.1 m).
-        anchors: Extra translation starts of the multistart search (clutter), see :func:`global_multistart`.
-        model_spacing: Synthetic-cloud spacing (m).
-        **kwargs: Passed to :func:`register` (``global_method``, ``refine``, ``device``, ``seed``, ...).
-
-    Returns:
-        :class:`SensorCalibration` with ``T_base_sensor`` (= ``T_S,k``).
-
-    Raises:
-        ValueError: An empty cloud (before or after the cutoff), no robot-sized cluster, a bad ``q0``.
-    """
-    t0 = time.perf_counter()
-    p = check_cloud(cloud, "cloud")
-    p = p[np.linalg.norm(p, axis=1) > 1e-9]
-    if max_range is not None:
-        p = p[np.linalg.norm(p, axis=1) <= max_range]
-    p = voxel_downsample(check_cloud(p, "cloud after the range cutoff", 6), voxel)
-    if remove_planes:
-        p = remove_planar_patches(p, voxel, plane_min_width, seed=kwargs.get("seed", 0))[0]
-    check_cloud(p, "cloud after the cutoff", 6)
-    t_cut = time.perf_counter() - t0
-    tgt, tgt_n = robot_cloud(model, q0, model_spacing)
-    kwargs.setdefault("viewpoint", np.zeros(3))
-    kwargs.setdefault("anchors", anchors)
-    best = register(p, tgt, tgt_n, voxel=voxel, **kwargs)
-    timings = {"cutoff": t_cut, **best.timings, "total": time.perf_counter() - t0}
-    log.info("calibrate_sensor: %s, fitness %.3f, %.2f s", best.path, best.fitness, timings["total"])
-    return SensorCalibration(best.T_target_source, best, timings)

@@ -106,6 +106,9 @@ class TrainConfig(Config):
             number of epochs is set from its duration so that the run ends within the budget (at most ``epochs``,
             at least 2), and the learning-rate schedule is stretched to the new length: the same recipe then fits
             its time on a slower or a faster card.
+        torch_threads: ``torch.set_num_threads`` for a run on the CPU (process-wide, logged; 0 = leave torch's
+            setting). One thread by default: on a shared 2-core machine torch's default of 2 made a training step
+            up to 20× slower.
         steps_per_epoch: optimizer steps per epoch (0 = one pass over the training set; with a streamed source,
             which never repeats, the epoch length must be given).
         cache_frozen_gb: with a frozen prefix (``model.trainable`` other than ``all``) and no on-device
@@ -142,6 +145,7 @@ class TrainConfig(Config):
     recalibrate_bn: int = 0
     steps_per_epoch: int = 0
     time_budget_s: float = 0.0
+    torch_threads: int = 1
     cache_frozen_gb: float = 4.0
 
     @property
@@ -170,6 +174,8 @@ class TrainConfig(Config):
             self.steps_per_epoch,
             "an int >= 0 (0 = one pass over the training set)",
         )
+        check(isinstance(self.torch_threads, int) and self.torch_threads >= 0, "torch_threads", self.torch_threads,
+              "an int >= 0 (0 = leave torch's setting)")  # fmt: skip
         for name in ("epochs", "batch_size", "eval_every", "num_workers"):
             v = getattr(self, name)
             check(isinstance(v, int) and v >= 1, name, v, "an int >= 1")
@@ -624,6 +630,9 @@ def train(
     seed_everything(cfg.seed)
     dev = resolve_device(cfg.device).torch
     cuda = dev.type == "cuda"
+    if not cuda and cfg.torch_threads and torch.get_num_threads() != cfg.torch_threads:
+        log.info("train: torch.set_num_threads(%d) (was %d)", cfg.torch_threads, torch.get_num_threads())
+        torch.set_num_threads(cfg.torch_threads)
     amp, cl = cfg.amp and cuda, cfg.channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
     gen = torch.Generator(device=dev).manual_seed(cfg.seed)

@@ -36,7 +36,11 @@ def demo_step(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    est = KnifeEstimator.pretrained(device=dev)
+    try:
+        est = KnifeEstimator.pretrained(device=dev)
+    except FileNotFoundError as e:  # an installation without the shipped file: say so, and show the pipeline
+        log.warning("%s: the demo trains a tiny estimator on streamed frames instead (not an accurate one)", e)
+        est = _tiny_estimator(dev, out / "knife_tiny")
     st = KnifeStream("target", batch=n_states, frames_per_state=2, device=dev, seed=seed)
     blk = st.next()
     frames = blk["frames"].cpu().numpy()
@@ -59,6 +63,20 @@ def demo_step(
     atomic_write_json(out / "knife_demo.json", summary)
     log.info("knife step: %s", summary["test"])
     return summary
+
+
+def _tiny_estimator(dev: Device, out: Path) -> KnifeEstimator:
+    """A small network trained for a minute on streamed frames (when no checkpoint ships)."""
+    from ._model import ModelConfig
+    from ._preprocess import PreprocessParams
+    from ._train import TrainConfig, train
+
+    pre = PreprocessParams(input_size=64, blur_sigma_px=1.0)
+    st = KnifeStream("train", batch=16, frames_per_state=2, device=dev, seed=7, preprocess=pre)
+    cfg = TrainConfig(epochs=2, steps_per_epoch=10, batch_size=16, lr=2e-3, device=str(dev),
+                      model=ModelConfig(width_mult=0.35, head=(32,), trainable="all"))  # fmt: skip
+    res = train(cfg, None, None, out, progress=False, stream=st)
+    return KnifeEstimator.from_checkpoint(res["best_checkpoint"], device=dev)
 
 
 def _frames_png(frames: np.ndarray, truth: np.ndarray, pred: np.ndarray, path: Path) -> Path:

@@ -11,6 +11,7 @@ from ._drill import *  # noqa: F403
 from ._filters import *  # noqa: F403
 from ._forward_dynamics import *  # noqa: F403
 from ._replay import *  # noqa: F403
+from ._sampled_loop import *  # noqa: F403
 from ._servo import *  # noqa: F403
 from ._stability import *  # noqa: F403
 from ._teaching import *  # noqa: F403

@@ -37,6 +37,7 @@ __all__ = [
     "Identifiability",
     "JointIdentification",
     "JointModel",
+    "SERVO_KINDS",
     "PDDesign",
     "PDGains",
     "chirp_signal",
@@ -51,6 +52,7 @@ __all__ = [
     "profile_omega_n",
     "rsi_pd_tf",
     "second_order_model",
+    "ServoModel",
     "simulate_joint",
     "DrillKinematics",
     "TipDeviation",
@@ -476,6 +478,197 @@ def design_pd(
         raise ValueError(f"overshoot = {overshoot}: the cancelling PD overshoots by {os_:.4f} at t_1% = {ts:.4f} s")
     log.info("PD design: Kp=%.5g Td=%.5g -> overshoot %.2f %%, t_1%% %.1f ms", g.Kp, g.Td, 100 * os_, 1e3 * ts)
     return PDDesign(g, poles, os_, ts, dc, "slow_pole_cancellation")
+
+
+# ------------------------------------------------------------------------ servo models for loops
+SERVO_KINDS = ("ideal", "pt2", "rsi")
+
+
+def _arr(v: Any, name: str, positive: bool = True) -> np.ndarray:
+    a = np.asarray(v, float)
+    if not np.all(np.isfinite(a)) or (positive and np.any(a <= 0)) or (not positive and np.any(a < 0)):
+        raise ValueError(f"ServoModel.{name} = {v!r}: expected finite values {'> 0' if positive else '>= 0'}")
+    return a
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ServoModel:
+    """The joint servos between the controller's position command and the actual tcp, along one axis.
+
+    The sampled force-loop analysis (:class:`~controllers.SampledLoop`) puts this block between the
+    (delayed, interpolated) command ``r(t)`` and the tcp position ``x_r(t)`` that presses the sensor. With equal
+    closed-loop joint dynamics the tcp follows the joints' loop (Eq 6.9–6.12), so one joint loop models the axis.
+
+    Kinds (every parameter may be an array; they broadcast to one batch):
+
+    * ``"ideal"``: ``x_r = r`` (a lag-free robot);
+    * ``"pt2"``: ``x_r = ω² / (s² + 2ζω s + ω²) · r`` (continuous; e.g. the model function of a joint loop
+      designed to ``t_1%`` and an overshoot, :meth:`from_spec`);
+    * ``"rsi"``: the identified joint loop of §6.2.3 — the RSI PD of Eq 6.14 at the cycle time, acting on
+      ``e_k = r(t_k) − x_r(t_k)``, its output held over the cycle (ZOH) into Eq 6.7
+      ``G_o(s) = K / (s²/ω_n² + 2ζ s/ω_n + 1) · 1/s`` (``integrator=False``: ``G_An`` without the ``1/s``).
+      Its PD runs at the loop's cycle, so the same ``K_p, T_d`` at another cycle are another controller.
+
+    Attributes:
+        kind: One of :data:`SERVO_KINDS`.
+        omega: ``pt2``: bandwidth ω (rad/s); ``rsi``: the joint's ``ω_n``.
+        zeta: ``pt2``: damping ratio; ``rsi``: the joint's ``ζ``.
+        gain: ``rsi``: the joint's ``K``.
+        kp: ``rsi``: PD gain ``K_p``.
+        td: ``rsi``: PD derivative time ``T_d`` (s).
+        integrator: ``rsi``: loop around ``G_o`` (default) or ``G_An``.
+        label: Name for tables and plots.
+    """
+
+    kind: str = "ideal"
+    omega: Any = None
+    zeta: Any = None
+    gain: Any = None
+    kp: Any = None
+    td: Any = None
+    integrator: bool = True
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in SERVO_KINDS:
+            raise ValueError(f"ServoModel.kind = {self.kind!r}: expected one of {SERVO_KINDS}")
+        need = {"ideal": (), "pt2": ("omega", "zeta"), "rsi": ("omega", "zeta", "gain", "kp", "td")}[self.kind]
+        for f in ("omega", "zeta", "gain", "kp", "td"):
+            v = getattr(self, f)
+            if f in need:
+                if v is None:
+                    raise ValueError(f"ServoModel.{f} is required for kind {self.kind!r}")
+                object.__setattr__(self, f, _arr(v, f, positive=f != "td"))
+            elif v is not None:
+                raise ValueError(f"ServoModel.{f} = {v!r} does not apply to kind {self.kind!r}")
+        try:
+            self.batch_shape  # noqa: B018 - checks that the parameters broadcast
+        except ValueError as e:
+            raise ValueError(f"ServoModel parameters do not broadcast: {e}") from e
+        if not self.label:
+            object.__setattr__(self, "label", self.kind)
+
+    # -- presets -----------------------------------------------------------------------------------
+    @classmethod
+    def ideal(cls) -> ServoModel:
+        """A lag-free robot: the tcp is where the command puts it."""
+        return cls("ideal", label="ideal")
+
+    @classmethod
+    def pt2(cls, omega: Any, zeta: Any, label: str = "") -> ServoModel:
+        """Continuous ``ω²/(s² + 2ζω s + ω²)`` (arrays broadcast)."""
+        return cls("pt2", omega=omega, zeta=zeta, label=label or "pt2")
+
+    @classmethod
+    def from_spec(cls, settling_time: float, overshoot: float = 0.05, band: float = 0.01) -> ServoModel:
+        """The PT2 model function with this ``t_1%`` and overshoot (§6.2.3.3: 120 ms, 5 % for A3/A5)."""
+        zeta, w = pt2_from_spec(overshoot, settling_time, band)
+        return cls("pt2", omega=w, zeta=zeta, label=f"PT2 t1%={1e3 * settling_time:g} ms, {100 * overshoot:g} %")
+
+    @classmethod
+    def rsi(cls, model: JointModel, gains: PDGains, integrator: bool = True, label: str = "") -> ServoModel:
+        """One identified joint (Eq 6.7) closed by the RSI PD (Eq 6.14)."""
+        return cls(
+            "rsi", omega=model.omega_n, zeta=model.zeta, gain=model.K, kp=gains.Kp, td=gains.Td,
+            integrator=integrator, label=label or "rsi",
+        )  # fmt: skip
+
+    @classmethod
+    def table_6_2(cls, joint: str = "A3", gains: str = "designed", integrator: bool = True) -> ServoModel:
+        """The Table 6.2 loop of one joint as a preset.
+
+        Args:
+            joint: ``"A2"``, ``"A3"`` or ``"A5"``.
+            gains: ``"designed"`` — the PD of :func:`design_pd` that meets the thesis's targets
+                (:data:`JOINT_SETTLING_TARGETS`, 5 %) at 4 ms; ``"table"`` — Table 6.2's own ``K_p, T_d``
+                (around ``G_o`` they overshoot 67–75 % and settle in seconds, see docs/CONTROLLERS_ANALYSIS.md).
+            integrator: Loop around ``G_o`` (with the ``1/s``) or ``G_An`` (then only with ``gains="table"``).
+        """
+        if joint not in TABLE_6_2:
+            raise ValueError(f"joint = {joint!r}: expected one of {sorted(TABLE_6_2)}")
+        if gains not in ("designed", "table"):
+            raise ValueError(f"gains = {gains!r}: expected 'designed' or 'table'")
+        if gains == "designed" and not integrator:
+            raise ValueError(
+                "gains = 'designed' needs integrator=True: design_pd places the poles of the G_o loop; the literal "
+                "G_An reading (integrator=False) goes with Table 6.2's own gains (gains='table')"
+            )
+        model, table = TABLE_6_2[joint]
+        g = _designed_gains(joint) if gains == "designed" else table
+        return cls.rsi(model, g, integrator, label=f"Table 6.2 {joint} ({gains} PD)")
+
+    # -- structure -----------------------------------------------------------------------------------
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """Broadcast shape of the parameters (``()`` for scalars and for ``ideal``)."""
+        vals = [
+            np.shape(getattr(self, f)) for f in ("omega", "zeta", "gain", "kp", "td") if getattr(self, f) is not None
+        ]
+        return np.broadcast_shapes(*vals) if vals else ()
+
+    @property
+    def n_states(self) -> int:
+        """Continuous states: 0 (ideal), 2 (pt2), 3 (rsi around ``G_o``) or 2 (rsi around ``G_An``)."""
+        return {"ideal": 0, "pt2": 2, "rsi": 3 if self.integrator else 2}[self.kind]
+
+    def state_space(self, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous part ``ẋ = A x + B u``, ``x_r = C x`` broadcast to ``shape`` (default the batch shape).
+
+        ``u`` is the command ``r`` (``pt2``) or the held PD output (``rsi``); the first state is ``x_r``.
+        ``ideal`` has no states (``x_r = r``): ``A (…, 0, 0)``.
+        """
+        shape = self.batch_shape if shape is None else shape
+        n = self.n_states
+        A, B, C = np.zeros((*shape, n, n)), np.zeros((*shape, n, 1)), np.zeros((*shape, 1, n))
+        if n == 0:
+            return A, B, C
+        w = np.broadcast_to(self.omega, shape)
+        z = np.broadcast_to(self.zeta, shape)
+        C[..., 0, 0] = 1.0
+        if self.kind == "pt2":  # [x_r, ẋ_r]
+            A[..., 0, 1] = 1.0
+            A[..., 1, 0] = -(w**2)
+            A[..., 1, 1] = -2.0 * z * w
+            B[..., 1, 0] = w**2
+            return A, B, C
+        K = np.broadcast_to(self.gain, shape)
+        if self.integrator:  # [q, v, v̇] with v = G_An u, q = ∫ v
+            A[..., 0, 1] = 1.0
+            A[..., 1, 2] = 1.0
+            A[..., 2, 1] = -(w**2)
+            A[..., 2, 2] = -2.0 * z * w
+            B[..., 2, 0] = K * w**2
+        else:  # [q, q̇] with q = G_An u
+            A[..., 0, 1] = 1.0
+            A[..., 1, 0] = -(w**2)
+            A[..., 1, 1] = -2.0 * z * w
+            B[..., 1, 0] = K * w**2
+        return A, B, C
+
+    def pd_coefficients(self, T: float, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(a0, a1)`` of the RSI PD recursion ``u_k = a0 e_k + a1 e_{k−1}`` (Eq 6.14) at cycle ``T``."""
+        if self.kind != "rsi":
+            raise ValueError(f"pd_coefficients: kind {self.kind!r} has no PD (only 'rsi')")
+        T = _check_T(T)
+        shape = self.batch_shape if shape is None else shape
+        kp, td = np.broadcast_to(self.kp, shape), np.broadcast_to(self.td, shape)
+        return kp * (T + td) / T, -kp * td / T
+
+    def index(self, i) -> ServoModel:
+        """One element (or a sub-batch) of a batched servo."""
+        kw = {f: (None if getattr(self, f) is None else np.broadcast_to(getattr(self, f), self.batch_shape)[i])
+              for f in ("omega", "zeta", "gain", "kp", "td")}  # fmt: skip
+        return dataclasses.replace(self, **kw)
+
+
+_DESIGNED: dict[str, PDGains] = {}
+
+
+def _designed_gains(joint: str) -> PDGains:
+    if joint not in _DESIGNED:
+        model = TABLE_6_2[joint][0]
+        _DESIGNED[joint] = design_pd(model, JOINT_SETTLING_TARGETS[joint], 0.05, T_RSI).gains
+    return _DESIGNED[joint]
 
 
 # ------------------------------------------------------------------------- drill tip (Eq 6.5–6.12)

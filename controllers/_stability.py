@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import scipy.optimize
@@ -54,6 +54,9 @@ __all__ = [
     "step_info",
     "thesis_contact_cases",
 ]
+
+if TYPE_CHECKING:
+    from ._sampled_loop import SampledLoop
 
 log = logging.getLogger(__name__)
 
@@ -205,21 +208,37 @@ def gain_margin(num: np.ndarray, den: np.ndarray) -> GainMargin:
     )
 
 
-def kf_max(p: ContactParams) -> GainMargin:
-    """Largest stable force gain of the 3-mass loop (Eq 3.33): stable gains of ``D6 + K_f K_s (N3 - N2)``.
+def kf_max(p: ContactParams, loop: SampledLoop | None = None, **scan) -> GainMargin:
+    """Largest stable force gain ``K_f,max`` of the contact loop, continuous (the thesis) or as implemented.
 
     Args:
         p: Parameters, batch shape ``S`` (thousands of sets are fine).
+        loop: ``None`` — the continuous 3-mass loop of Eq 3.33, the stable gains of ``D6 + K_f K_s (N3 − N2)``
+            found exactly (§3.3, the thesis's analysis). A :class:`~controllers.SampledLoop` — the loop with its
+            cycle time, interpolation delay, joint servos and filter (:func:`~controllers.sampled_gain_margin`).
+        scan: ``k_range``/``per_decade`` of the sampled scan.
 
     Returns:
-        :class:`GainMargin`; ``.K_max`` is ``K_f,max`` with shape ``S``.
+        :class:`GainMargin`; ``.K_max`` is ``K_f,max`` with shape ``S`` (broadcast with the loop's parameters).
     """
+    if loop is not None:
+        from ._sampled_loop import sampled_gain_margin  # the sampled loop builds on this module's servo helpers
+
+        return sampled_gain_margin(p, loop, **scan)
     G = open_loop_tf(p)
     return gain_margin(G.num, G.den)
 
 
-def closed_loop_poles(p: ContactParams, K_f: Any) -> np.ndarray:
-    """Closed-loop poles, the roots of ``D6 + K_f K_s (N3 - N2)``; shape ``(*broadcast(S, K_f), 6)``."""
+def closed_loop_poles(p: ContactParams, K_f: Any, loop: SampledLoop | None = None) -> np.ndarray:
+    """Closed-loop poles of the contact loop.
+
+    The s-plane roots of ``D6 + K_f K_s (N3 - N2)`` ``(*broadcast(S, K_f), 6)``, or with a
+    :class:`~controllers.SampledLoop` the z-plane poles of its one-cycle map (by decreasing modulus).
+    """
+    if loop is not None:
+        from ._sampled_loop import sampled_poles
+
+        return sampled_poles(p, loop, K_f)
     return poly_roots(closed_loop_tf(p, K_f).den)
 
 
@@ -237,10 +256,17 @@ class RootLocus(NamedTuple):
     zeros: np.ndarray
     K_f_max: np.ndarray
     poles_at_max: np.ndarray
+    cycle: float | None = None
 
 
-def root_locus(p: ContactParams, gains: np.ndarray | None = None, n: int = 300, track: bool | None = None) -> RootLocus:
-    """Closed-loop poles of the 3-mass loop over a gain grid.
+def root_locus(
+    p: ContactParams,
+    gains: np.ndarray | None = None,
+    n: int = 300,
+    track: bool | None = None,
+    loop: SampledLoop | None = None,
+) -> RootLocus:
+    """Closed-loop poles over a gain grid: s-plane for the continuous 3-mass loop, z-plane with a ``loop``.
 
     Args:
         p: Parameters, batch shape ``S``.
@@ -249,11 +275,13 @@ def root_locus(p: ContactParams, gains: np.ndarray | None = None, n: int = 300, 
         n: Number of gains when ``gains`` is not given.
         track: Order the poles into continuous branches (nearest assignment between consecutive gains);
             default only for batches of at most 64 sets.
+        loop: ``None`` (continuous, Eq 3.33) or a :class:`~controllers.SampledLoop`; then the poles are in the
+            z-plane, ``zeros`` are not computed (nan) and ``cycle`` is set.
 
     Returns:
         :class:`RootLocus`.
     """
-    km = kf_max(p).K_max
+    km = kf_max(p, loop).K_max
     if gains is None:
         finite = km[np.isfinite(km) & (km > 0)]
         top = 1.5 * (finite.max() if finite.size else 100.0)
@@ -262,10 +290,9 @@ def root_locus(p: ContactParams, gains: np.ndarray | None = None, n: int = 300, 
     gains = np.asarray(gains, float)
     if gains.ndim != 1 or np.any(gains < 0) or not np.all(np.isfinite(gains)):
         raise ValueError(f"gains has shape {gains.shape}: expected (G,) finite values >= 0")
-    G = open_loop_tf(p)
-    shape = p.batch_shape
-    poles = closed_loop_poles(p, np.broadcast_to(gains, (*shape, gains.size)).transpose(-1, *range(len(shape))))
-    poles = np.moveaxis(poles, 0, -2)  # (*S, G, 6)
+    shape = km.shape
+    poles = closed_loop_poles(p, np.broadcast_to(gains, (*shape, gains.size)).transpose(-1, *range(len(shape))), loop)
+    poles = np.moveaxis(poles, 0, -2)  # (*S, G, n)
     if track is None:
         track = int(np.prod(shape)) <= 64
     if track:
@@ -276,11 +303,14 @@ def root_locus(p: ContactParams, gains: np.ndarray | None = None, n: int = 300, 
                 _, col = scipy.optimize.linear_sum_assignment(cost)
                 flat[b, g] = flat[b, g][col]
         poles = flat.reshape(poles.shape)
-    zeros = _roots_trimmed(G.num)
     finite = np.isfinite(km)
-    at_max = closed_loop_poles(p, np.where(finite, km, 0.0))
+    at_max = closed_loop_poles(p, np.where(finite, km, 0.0), loop)
     at_max = np.where(finite[..., None], at_max, np.nan + 0j)
-    return RootLocus(gains, poles, poly_roots(G.den), zeros, km, at_max)
+    if loop is not None:
+        zeros = np.full((*shape, 1), np.nan + 0j)
+        return RootLocus(gains, poles, closed_loop_poles(p, np.zeros(shape), loop), zeros, km, at_max, loop.cycle)
+    G = open_loop_tf(p)
+    return RootLocus(gains, poles, poly_roots(G.den), _roots_trimmed(G.num), km, at_max)
 
 
 def _roots_trimmed(c: np.ndarray) -> np.ndarray:
@@ -513,7 +543,8 @@ def plot_root_locus(
         path: PNG file.
         title: Figure title.
         zoom: If given, a second panel limited to ``|s| <= zoom`` rad/s (the slow robot/environment poles
-            next to the full view, where the fast sensor pair lives).
+            next to the full view, where the fast sensor pair lives); for a z-plane locus (``locus.cycle``
+            set, drawn with the unit circle) the neighbourhood of ``z = 1`` these poles map to.
     """
     from matplotlib.figure import Figure
 
@@ -537,17 +568,29 @@ def plot_root_locus(
             pm = locus.poles_at_max[b]
             if np.all(np.isfinite(pm)):
                 ax.plot(pm.real, pm.imag, "D", color=c, ms=5)
-        ax.axvline(0.0, color="k", lw=0.8)
+        var = "s [rad/s]" if locus.cycle is None else "z"
+        if locus.cycle is None:
+            ax.axvline(0.0, color="k", lw=0.8)
+        else:
+            th = np.linspace(0.0, 2 * np.pi, 361)
+            ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
+            ax.set_aspect("equal", "box")
         ax.axhline(0.0, color="k", lw=0.5)
-        ax.set_xlabel("Re s [rad/s]")
-        ax.set_ylabel("Im s [rad/s]")
+        ax.set_xlabel(f"Re {var}")
+        ax.set_ylabel(f"Im {var}")
         ax.grid(True, alpha=0.3)
     axes[0].set_title(title)
     axes[0].legend(loc="best", fontsize=8)
     if zoom is not None:
-        axes[1].set_xlim(-zoom, 0.2 * zoom)
-        axes[1].set_ylim(-zoom, zoom)
-        axes[1].set_title(f"zoom |s| < {zoom:g} rad/s")
+        if locus.cycle is None:
+            axes[1].set_xlim(-zoom, 0.2 * zoom)
+            axes[1].set_ylim(-zoom, zoom)
+            axes[1].set_title(f"zoom |s| < {zoom:g} rad/s")
+        else:  # the slow poles |s| < zoom sit near z = 1
+            r = 1 - np.exp(-zoom * locus.cycle)
+            axes[1].set_xlim(1 - 1.2 * r, 1 + 0.4 * r)
+            axes[1].set_ylim(-r, r)
+            axes[1].set_title(f"zoom near z = 1 (|s| < {zoom:g} rad/s)")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -101,3 +101,30 @@ def test_cfw_control_stability_subprocess(tmp_path):
         timeout=300,
     )
     assert bad.returncode == 2 and "grid" in bad.stderr
+
+
+def test_experiment_sampled_stability_quick(tmp_path):
+    """``cfw reproduce fig3.11-sampled --quick``: the claims table, the 11× servo effect, the map and loci."""
+    from train.experiments import load
+
+    mod = load("fig3.11-sampled")
+    cfg = mod.CONFIG(quick=True)
+    cfg.validate()
+    ctx = _ctx(tmp_path, "reproduce fig3.11-sampled")
+    res = mod.run(cfg, ctx)
+    assert res.verdict == "pass"
+    for f in res.artifacts:
+        assert (ctx.out / f).read_bytes()[:8] == PNG, f
+    kf = res.metrics["kf_max"]
+    cont, zoh = kf["2 springs / continuous (thesis)"], kf["2 springs / 3-mass, sampled (ZOH)"]
+    assert cont["stiffer_wider"] and cont["slower_wider"], cont  # the thesis's claims in its own model
+    assert not zoh["stiffer_wider"], zoh  # sampling reverses "stiffer is more stable"
+    p = ctl.thesis_contact_cases(2)["matched"]
+    np.testing.assert_allclose(cont["matched"], ctl.kf_max(p).K_max, rtol=1e-12)
+    assert 1.5 < cont["matched"] / zoh["matched"] < 2.0
+    ke = res.metrics["ke_max"]["demo"]
+    b, T = mod.DEMO_GAINS["damping"], cfg.cycle
+    assert 0.95 < ke["lag-free"] / (2 * b / T) < 1.15, ke  # the cycle limit ≈ 2b/T
+    assert 9.0 < ke["lag-free"] / ke["thesis-like PT2"] < 13.0, ke  # ≈ 11× lower with thesis-like servos
+    m = res.metrics["map"]
+    assert np.all(np.diff(np.asarray(m["demo"]), axis=1) > 0), "K_e,max grows with servo bandwidth"

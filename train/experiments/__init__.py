@@ -124,3 +124,5 @@ def load(name: str) -> ModuleType:
 
 # ---------------------------------------------------------------------------- the declared experiments
 # (one line each; keep them in thesis order)
+register("fig3.11-sampled", "§3.3 stability with the 4 ms cycle and the joint servos: claims, K_e,max map",
+         "§3.3, Fig 3.9–3.11; §6.2.3, Table 6.2", "train.experiments.sampled_stability")  # fmt: skip

@@ -11,6 +11,7 @@ reference point = tcp origin), columns = joints.
 """
 
 from functools import cache
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -23,11 +24,17 @@ _DTYPES = {torch.float32: "float32", torch.float64: "float64"}
 
 
 @cache
-def _fk_kernel(precision: str):
-    """Warp FK + Jacobian kernel specialized for ``float32`` or ``float64`` (cached per precision)."""
+def _fk_funcs(precision: str) -> SimpleNamespace:
+    """The Warp functions of the one FK (cached per precision): used by the FK kernel here and fused kernels.
+
+    Attributes of the namespace: ``scalar, vec3, mat33, mat44`` (types); ``joint_rotation(axis, angle)``;
+    ``link_step(T_parent, origin, axis, q) -> T`` (one revolute joint: ``T_parent · origin · Rot(axis, q)``);
+    ``jacobian_column(T_joint, axis, p_tcp) -> (v, z)`` (the joint's column of ``J_base_tcp``, rows ``[v; ω]``).
+    """
     wp = warp_module()
     scalar = wp.float32 if precision == "float32" else wp.float64
     mat44 = wp.types.matrix(shape=(4, 4), dtype=scalar)
+    mat33 = wp.types.matrix(shape=(3, 3), dtype=scalar)
     vec3 = wp.types.vector(length=3, dtype=scalar)
     one, zero = scalar(1.0), scalar(0.0)
 
@@ -47,6 +54,34 @@ def _fk_kernel(precision: str):
             zero, zero, zero, one,
         )  # fmt: skip
 
+    @wp.func
+    def link_step(T: mat44, origin: mat44, axis: vec3, q: scalar):
+        return T * origin * joint_rotation(axis, q)
+
+    @wp.func
+    def jacobian_column(Tj: mat44, a: vec3, p_tcp: vec3):
+        z = vec3(
+            Tj[0, 0] * a[0] + Tj[0, 1] * a[1] + Tj[0, 2] * a[2],
+            Tj[1, 0] * a[0] + Tj[1, 1] * a[1] + Tj[1, 2] * a[2],
+            Tj[2, 0] * a[0] + Tj[2, 1] * a[1] + Tj[2, 2] * a[2],
+        )
+        v = wp.cross(z, p_tcp - vec3(Tj[0, 3], Tj[1, 3], Tj[2, 3]))
+        return v, z
+
+    return SimpleNamespace(
+        scalar=scalar, vec3=vec3, mat33=mat33, mat44=mat44, joint_rotation=joint_rotation, link_step=link_step,
+        jacobian_column=jacobian_column,
+    )  # fmt: skip
+
+
+@cache
+def _fk_kernel(precision: str):
+    """Warp FK + Jacobian kernel specialized for ``float32`` or ``float64`` (cached per precision)."""
+    wp = warp_module()
+    f = _fk_funcs(precision)
+    scalar, mat44, vec3 = f.scalar, f.mat44, f.vec3
+    link_step, jacobian_column = f.link_step, f.jacobian_column
+
     def fk_jacobian(
         # Model:
         joint_origin: wp.array(dtype=mat44),
@@ -62,21 +97,14 @@ def _fk_kernel(precision: str):
         T = wp.identity(n=4, dtype=scalar)
         frames_out[b, 0] = T
         for j in range(6):
-            T = T * joint_origin[j] * joint_rotation(joint_axis[j], q_in[b, j])
+            T = link_step(T, joint_origin[j], joint_axis[j], q_in[b, j])
             frames_out[b, j + 1] = T
         for k in range(4):
             T = T * fixed_chain[k]
             frames_out[b, 7 + k] = T
         p_tcp = vec3(T[0, 3], T[1, 3], T[2, 3])
         for j in range(6):
-            Tj = frames_out[b, j + 1]
-            a = joint_axis[j]
-            z = vec3(
-                Tj[0, 0] * a[0] + Tj[0, 1] * a[1] + Tj[0, 2] * a[2],
-                Tj[1, 0] * a[0] + Tj[1, 1] * a[1] + Tj[1, 2] * a[2],
-                Tj[2, 0] * a[0] + Tj[2, 1] * a[1] + Tj[2, 2] * a[2],
-            )
-            v = wp.cross(z, p_tcp - vec3(Tj[0, 3], Tj[1, 3], Tj[2, 3]))
+            v, z = jacobian_column(frames_out[b, j + 1], joint_axis[j], p_tcp)
             for r in range(3):
                 jac_out[b, r, j] = v[r]
                 jac_out[b, r + 3, j] = z[r]
@@ -135,14 +163,36 @@ class Kinematics:
     def _init_torch(self) -> None:
         import pytorch_kinematics as pk
 
-        # pytorch-kinematics parses origins in the default dtype: parse in float64 so nothing is lost.
+        from ._urdf import joint_origins
+
         default = torch.get_default_dtype()
         torch.set_default_dtype(torch.float64)
         try:
             chain = pk.build_serial_chain_from_urdf(self.model.to_urdf().encode(), "tcp")
         finally:
             torch.set_default_dtype(default)
+        # pytorch-kinematics 0.10 builds each origin's rotation from float32 rpy (and the URDF has 12 digits):
+        # write the model's float64 transforms into the chain's static offsets (link offsets are identity here).
+        exact = joint_origins(self.model)
+        offsets = chain._static_offsets.to(torch.float64).clone()
+        for i, name in chain.idx_to_frame.items():
+            if name in exact:
+                offsets[i] = torch.as_tensor(exact[name])
+        chain._static_offsets = offsets
         self._chain = chain.to(dtype=self.dtype, device=self.device.torch)
+
+    # -- Warp building blocks for kernels that fuse the FK ----------------------------------------------
+    @property
+    def warp_funcs(self) -> SimpleNamespace:
+        """The Warp functions of this FK at this precision (``link_step``, ``jacobian_column``, the types)."""
+        return _fk_funcs(_DTYPES[self.dtype])
+
+    @property
+    def warp_arrays(self) -> tuple:
+        """``(joint_origin (6,) mat44, joint_axis (6,) vec3, fixed_chain (4,) mat44)`` on the device (warp backend)."""
+        if self.backend != "warp":
+            raise ValueError("warp_arrays needs backend='warp'")
+        return self._origin, self._axis, self._fixed
 
     # -- API ---------------------------------------------------------------------------------------
     def _prepare(self, q, validate: bool) -> tuple[torch.Tensor, bool]:

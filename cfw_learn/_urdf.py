@@ -28,6 +28,21 @@ def _fixed(name: str, parent: str, child: str, T: np.ndarray) -> str:
     )
 
 
+def joint_origins(model: RobotModel) -> dict[str, np.ndarray]:
+    """``{child link: T_parent_child (4, 4)}`` of every URDF joint (revolute and fixed), in float64.
+
+    The URDF text carries 12 significant digits, and pytorch-kinematics 0.10 turns the ``rpy`` of each origin into a
+    rotation in float32 whatever the default dtype (``urdf._convert_transform``): FK comes out 3e-8-accurate even
+    as a float64 chain. :class:`~cfw_learn.Kinematics` writes these exact transforms into the chain instead.
+    """
+    out = {j.child: j.T_parent_origin for j in model.joints}
+    out["flange"] = model.T_link6_flange
+    out["tool0"] = model.T_flange_tool0
+    out["ft_sensor"] = model.T_tool0_ft
+    out["tcp"] = model.tool.T_ft_tcp
+    return {k: np.asarray(v, np.float64) for k, v in out.items()}
+
+
 def to_urdf(model: RobotModel) -> str:
     """URDF text: six revolute joints with limits, fixed ``flange``, ``tool0``, ``ft_sensor``, ``tcp``."""
     out = ['<?xml version="1.0"?>', f'<robot name="{model.name}">']

@@ -10,7 +10,7 @@ import torch
 from cfw_learn import FRAMES, Kinematics, load_kr10, matrix_to_axis_angle
 
 N = 1000
-POS_TOL, ROT_TOL, JAC_TOL = 1e-6, 1e-6, 1e-5  # float64 (issue 2)
+POS_TOL, ROT_TOL, JAC_TOL = 1e-12, 1e-12, 1e-12  # float64, both backends (issue 37; measured ~2e-13: MJCF digits)
 F32_TOL = 1e-4  # float32: all of positions, rotations, Jacobian entries
 BODY_FRAMES = ["base_link", "link_1", "link_2", "link_3", "link_4", "link_5", "link_6"]
 SITE_FRAMES = ["flange", "tool0", "ft_sensor", "tcp"]
@@ -84,6 +84,16 @@ def test_float64_matches_mujoco(model, q, reference, backend):
     F, J = (x.numpy() for x in Kinematics(model, backend=backend).fk_jacobian(q))
     assert_frames_close(F, F_ref, POS_TOL, ROT_TOL, f"{backend} vs MuJoCo")
     np.testing.assert_allclose(J, J_ref, rtol=0, atol=JAC_TOL, err_msg=f"{backend} Jacobian vs mj_jacSite")
+
+
+def test_torch_backend_keeps_float64_origins(model):
+    """pytorch-kinematics builds origins from float32 rpy; the chain must carry the model's float64 transforms."""
+    kin = Kinematics(model, backend="torch")
+    F = kin.fk(np.zeros(6)).numpy()
+    T = np.eye(4)
+    for k, j in enumerate(model.joints):
+        T = T @ j.T_parent_origin
+        np.testing.assert_allclose(F[k + 1], T, rtol=0, atol=1e-15, err_msg=f"frame {FRAMES[k + 1]} at q = 0")
 
 
 def test_warp_matches_torch(model, q):

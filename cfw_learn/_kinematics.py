@@ -182,10 +182,12 @@ class Kinematics:
         self._chain = chain.to(dtype=self.dtype, device=self.device.torch)
 
     # -- Warp building blocks for kernels that fuse the FK ----------------------------------------------
-    @property
-    def warp_funcs(self) -> SimpleNamespace:
-        """The Warp functions of this FK at this precision (``link_step``, ``jacobian_column``, the types)."""
-        return _fk_funcs(_DTYPES[self.dtype])
+    @staticmethod
+    def warp_funcs(precision: str) -> SimpleNamespace:
+        """The Warp functions of the FK at ``"float32"``/``"float64"`` (``link_step``, ``jacobian_column``, types)."""
+        if precision not in ("float32", "float64"):
+            raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+        return _fk_funcs(precision)
 
     @property
     def warp_arrays(self) -> tuple:

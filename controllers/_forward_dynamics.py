@@ -25,11 +25,12 @@ body (mass ``m``, inertia ``I`` about its centre of mass, in tcp axes) can be ov
 import dataclasses
 import logging
 from functools import cache
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
-from cfw_learn import Device, Inertial, Kinematics, RobotModel, Tool, eigh, resolve_device, warp_module
+from cfw_learn import Device, Inertial, Kinematics, RobotModel, Tool, resolve_device, warp_module
 
 __all__ = [
     "DEFAULT_LINK_INERTIA",
@@ -54,8 +55,16 @@ _TCP = 10  # index of the tcp frame in cfw_learn.FRAMES
 
 
 @cache
-def _fd_kernel(precision: str, with_terms: bool):
-    """FD kernel for ``float32``/``float64``; ``with_terms`` also writes ``D`` and ``C q̇``."""
+def _fd_funcs(precision: str) -> SimpleNamespace:
+    """The Warp functions of the one forward dynamics (cached per precision), used by every FD kernel.
+
+    * ``world_body(R, p, m, com, I) -> (m, c, Iw)``: a body in base coordinates;
+    * ``merge(m1, c1, I1, m2, c2, I2)``: two bodies as one (mass, centre of mass, inertia about it);
+    * ``add_link(j, T_j, axis_j, link arrays…, Z, P, M, C, Iw)``: record link ``j`` of a chain walk;
+    * ``terms(Z, P, M, C, Iw, p_tcp, qd, wrench) -> (D, bias, tau)``: CRBA + Newton–Euler + ``τ = Jᵀ F``;
+    * ``chol_solve(D, rhs) -> x``: the written-out 6×6 Cholesky solve;
+    * types ``scalar, vec3, vec6, mat33, mat44, mat63, mat66, mat69`` (rows of ``mat69``: a row-major 3×3).
+    """
     wp = warp_module()
     scalar = wp.float32 if precision == "float32" else wp.float64
     vec3 = wp.types.vector(length=3, dtype=scalar)
@@ -64,6 +73,7 @@ def _fd_kernel(precision: str, with_terms: bool):
     mat44 = wp.types.matrix(shape=(4, 4), dtype=scalar)
     mat63 = wp.types.matrix(shape=(6, 3), dtype=scalar)
     mat66 = wp.types.matrix(shape=(6, 6), dtype=scalar)
+    mat69 = wp.types.matrix(shape=(6, 9), dtype=scalar)
     zero = scalar(0.0)
 
     @wp.func
@@ -87,58 +97,25 @@ def _fd_kernel(precision: str, with_terms: bool):
         return m, g, I1 + parallel_axis(m1, c1 - g) + I2 + parallel_axis(m2, c2 - g)
 
     @wp.func
-    def body(
-        frames_in: wp.array2d(dtype=mat44),
-        w: int,
-        j: int,
-        link_mass: wp.array(dtype=scalar),
-        link_com: wp.array(dtype=vec3),
-        link_inertia: wp.array(dtype=mat33),
-        ee_com: wp.array(dtype=vec3),
-        ee_mass_in: wp.array(dtype=scalar),
-        ee_inertia_in: wp.array(dtype=mat33),
-    ):
-        # Body j (0-based) in world coordinates; the end effector is welded to link_6 (j = 5).
-        T = frames_in[w, j + 1]
-        R = rot(T)
-        m = link_mass[j]
-        c = R * link_com[j] + pos(T)
-        Iw = R * link_inertia[j] * wp.transpose(R)
-        if j == 5:
-            Te = frames_in[w, _TCP]
-            Re = rot(Te)
-            ce = Re * ee_com[0] + pos(Te)
-            Ie = Re * ee_inertia_in[w] * wp.transpose(Re)
-            m, c, Iw = merge(m, c, Iw, ee_mass_in[w], ce, Ie)
-        return m, c, Iw
+    def world_body(R: mat33, p: vec3, m: scalar, com: vec3, I: mat33):  # noqa: E741
+        return m, R * com + p, R * I * wp.transpose(R)
 
-    def forward_dynamics(
-        # Model:
-        joint_axis: wp.array(dtype=vec3),
-        link_mass: wp.array(dtype=scalar),
-        link_com: wp.array(dtype=vec3),
-        link_inertia: wp.array(dtype=mat33),
-        ee_com: wp.array(dtype=vec3),
-        # Data in:
-        frames_in: wp.array2d(dtype=mat44),
-        qd_in: wp.array2d(dtype=scalar),
-        wrench_in: wp.array2d(dtype=scalar),
-        ee_mass_in: wp.array(dtype=scalar),
-        ee_inertia_in: wp.array(dtype=mat33),
-        # Data out:
-        qdd_out: wp.array2d(dtype=scalar),
-        mass_out: wp.array(dtype=mat66),
-        bias_out: wp.array2d(dtype=scalar),
-    ):
-        w = wp.tid()
-        # Joint axes z_j and axis points p_j (link frame origins) in base coordinates.
-        Z = mat63()
-        P = mat63()
-        for j in range(6):
-            T = frames_in[w, j + 1]
-            Z[j] = rot(T) * joint_axis[j]
-            P[j] = pos(T)
+    @wp.func
+    def get_I(Iw: mat69, j: int):
+        return mat33(Iw[j, 0], Iw[j, 1], Iw[j, 2], Iw[j, 3], Iw[j, 4], Iw[j, 5], Iw[j, 6], Iw[j, 7], Iw[j, 8])
 
+    @wp.func
+    def put_I(Iw: mat69, j: int, I: mat33):  # noqa: E741
+        out = Iw
+        for a in range(3):
+            for b in range(3):
+                out[j, 3 * a + b] = I[a, b]
+        return out
+
+    @wp.func
+    def terms(Z: mat63, P: mat63, M: vec6, C: mat63, Iw: mat69, p_tcp: vec3, qd: vec6, wrench: vec6):
+        # Joint axes Z_j, axis points P_j (link frame origins), bodies (M_j, C_j, Iw_j; the end effector merged
+        # into body 5), all in base coordinates.
         # (1) CRBA: composite bodies j..5 about their own centre of mass, wrist to base.
         D = mat66()
         Mc = zero
@@ -146,13 +123,12 @@ def _fd_kernel(precision: str, with_terms: bool):
         Ic = mat33()
         for jj in range(6):
             j = 5 - jj
-            mj, cj, Ij = body(frames_in, w, j, link_mass, link_com, link_inertia, ee_com, ee_mass_in, ee_inertia_in)
             if j == 5:
-                Mc = mj
-                gc = cj
-                Ic = Ij
+                Mc = M[j]
+                gc = C[j]
+                Ic = get_I(Iw, j)
             else:
-                Mc, gc, Ic = merge(mj, cj, Ij, Mc, gc, Ic)
+                Mc, gc, Ic = merge(M[j], C[j], get_I(Iw, j), Mc, gc, Ic)
             zj = Z[j]
             lin = Mc * wp.cross(zj, gc - P[j])  # linear momentum of the composite for q̇_j = 1
             ang = Ic * zj  # angular momentum about gc
@@ -161,32 +137,29 @@ def _fd_kernel(precision: str, with_terms: bool):
                     Dij = wp.dot(Z[i], ang + wp.cross(gc - P[i], lin))
                     D[i, j] = Dij
                     D[j, i] = Dij
-
         # (2) Newton–Euler with q̈ = 0: body forces f_j (at the CoM) and moments n_j (about the CoM).
         F = mat63()
         N = mat63()
-        C = mat63()
         om = vec3()
         omd = vec3()
         ap = vec3()  # acceleration of the axis point p_j
         for j in range(6):
-            zq = Z[j] * qd_in[w, j]
+            zq = Z[j] * qd[j]
             if j > 0:
                 r = P[j] - P[j - 1]
                 ap = ap + wp.cross(omd, r) + wp.cross(om, wp.cross(om, r))
             omd = omd + wp.cross(om, zq)
             om = om + zq
-            mj, cj, Ij = body(frames_in, w, j, link_mass, link_com, link_inertia, ee_com, ee_mass_in, ee_inertia_in)
-            rc = cj - P[j]
+            Ij = get_I(Iw, j)
+            rc = C[j] - P[j]
             ac = ap + wp.cross(omd, rc) + wp.cross(om, wp.cross(om, rc))
-            F[j] = mj * ac
+            F[j] = M[j] * ac
             N[j] = Ij * omd + wp.cross(om, Ij * om)
-            C[j] = cj
-        # Backward: force and moment (about p_j) transmitted through joint j; rhs = Jᵀ F − C q̇.
-        f_tcp = vec3(wrench_in[w, 0], wrench_in[w, 1], wrench_in[w, 2])
-        t_tcp = vec3(wrench_in[w, 3], wrench_in[w, 4], wrench_in[w, 5])
-        p_tcp = pos(frames_in[w, _TCP])
-        rhs = vec6()
+        # Backward: force and moment (about p_j) transmitted through joint j; tau = Jᵀ F.
+        f_tcp = vec3(wrench[0], wrench[1], wrench[2])
+        t_tcp = vec3(wrench[3], wrench[4], wrench[5])
+        bias = vec6()
+        tau = vec6()
         fs = vec3()
         ns = vec3()
         for jj in range(6):
@@ -195,14 +168,13 @@ def _fd_kernel(precision: str, with_terms: bool):
                 ns = ns + wp.cross(P[j + 1] - P[j], fs)
             ns = ns + N[j] + wp.cross(C[j] - P[j], F[j])
             fs = fs + F[j]
-            bias = wp.dot(Z[j], ns)
-            rhs[j] = wp.dot(Z[j], t_tcp + wp.cross(p_tcp - P[j], f_tcp)) - bias
-            if wp.static(with_terms):
-                bias_out[w, j] = bias
-        if wp.static(with_terms):
-            mass_out[w] = D
+            bias[j] = wp.dot(Z[j], ns)
+            tau[j] = wp.dot(Z[j], t_tcp + wp.cross(p_tcp - P[j], f_tcp))
+        return D, bias, tau
 
-        # (3) D = L Lᵀ (written out; D is SPD by construction), then forward/back substitution.
+    @wp.func
+    def chol_solve(D: mat66, rhs: vec6):
+        # D = L Lᵀ (written out; D is SPD by construction), then forward/back substitution.
         L = mat66()
         for j in range(6):
             s = D[j, j]
@@ -232,14 +204,166 @@ def _fd_kernel(precision: str, with_terms: bool):
                 if k > i:
                     s4 -= L[k, i] * y[k]
             y[i] = s4 / L[i, i]
+        return y
+
+    return SimpleNamespace(
+        scalar=scalar, vec3=vec3, vec6=vec6, mat33=mat33, mat44=mat44, mat63=mat63, mat66=mat66, mat69=mat69,
+        rot=rot, pos=pos, merge=merge, world_body=world_body, get_I=get_I, put_I=put_I, terms=terms,
+        chol_solve=chol_solve,
+    )  # fmt: skip
+
+
+@cache
+def _fd_kernel(precision: str, with_terms: bool):
+    """FD kernel on prepared link frames for ``float32``/``float64``; ``with_terms`` also writes ``D`` and ``C q̇``."""
+    wp = warp_module()
+    f = _fd_funcs(precision)
+    scalar, vec3, vec6, mat33, mat44, mat63, mat66, mat69 = (
+        f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat63, f.mat66, f.mat69,
+    )  # fmt: skip
+    rot, pos, merge, world_body, put_I, terms, chol_solve = (
+        f.rot, f.pos, f.merge, f.world_body, f.put_I, f.terms, f.chol_solve,
+    )  # fmt: skip
+
+    def forward_dynamics(
+        # Model:
+        joint_axis: wp.array(dtype=vec3),
+        link_mass: wp.array(dtype=scalar),
+        link_com: wp.array(dtype=vec3),
+        link_inertia: wp.array(dtype=mat33),
+        ee_com: wp.array(dtype=vec3),
+        # Data in:
+        frames_in: wp.array2d(dtype=mat44),
+        qd_in: wp.array2d(dtype=scalar),
+        wrench_in: wp.array2d(dtype=scalar),
+        ee_mass_in: wp.array(dtype=scalar),
+        ee_inertia_in: wp.array(dtype=mat33),
+        ee_per_world: int,
+        # Data out:
+        qdd_out: wp.array2d(dtype=scalar),
+        mass_out: wp.array(dtype=mat66),
+        bias_out: wp.array2d(dtype=scalar),
+    ):
+        w = wp.tid()
+        Z = mat63()
+        P = mat63()
+        C = mat63()
+        M = vec6()
+        Iw = mat69()
+        for j in range(6):
+            T = frames_in[w, j + 1]
+            R = rot(T)
+            Z[j] = R * joint_axis[j]
+            P[j] = pos(T)
+            m, c, I = world_body(R, pos(T), link_mass[j], link_com[j], link_inertia[j])  # noqa: E741
+            if j == 5:  # the end effector is welded to link_6
+                e = w * ee_per_world
+                Te = frames_in[w, _TCP]
+                me, ce, Ie = world_body(rot(Te), pos(Te), ee_mass_in[e], ee_com[0], ee_inertia_in[e])
+                m, c, I = merge(m, c, I, me, ce, Ie)  # noqa: E741
+            M[j] = m
+            C[j] = c
+            Iw = put_I(Iw, j, I)
+        qd = vec6()
+        wr = vec6()
         for i in range(6):
-            qdd_out[w, i] = y[i]
+            qd[i] = qd_in[w, i]
+            wr[i] = wrench_in[w, i]
+        D, bias, tau = terms(Z, P, M, C, Iw, pos(frames_in[w, _TCP]), qd, wr)
+        qdd = chol_solve(D, tau - bias)
+        for i in range(6):
+            qdd_out[w, i] = qdd[i]
+            if wp.static(with_terms):
+                bias_out[w, i] = bias[i]
+        if wp.static(with_terms):
+            mass_out[w] = D
 
     name = f"forward_dynamics_{precision}{'_terms' if with_terms else ''}"
     forward_dynamics.__name__ = name
     forward_dynamics.__qualname__ = name
     types = {"vec3": vec3, "mat33": mat33, "mat44": mat44, "mat66": mat66}
     return wp.kernel(forward_dynamics, module="unique", enable_backward=False), types
+
+
+@cache
+def _fk_fd_kernel(precision: str):
+    """``q̈ = f_FD(q, q̇, F)`` with the FK fused in (no link frames in memory): the public path's kernel."""
+    wp = warp_module()
+    f = _fd_funcs(precision)
+    k = _kinematics_funcs(precision)
+    scalar, vec3, vec6, mat33, mat44, mat63, mat69 = f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat63, f.mat69
+    rot, pos, merge, world_body, put_I, terms, chol_solve = (
+        f.rot, f.pos, f.merge, f.world_body, f.put_I, f.terms, f.chol_solve,
+    )  # fmt: skip
+    link_step = k.link_step
+
+    def fk_forward_dynamics(
+        # Model:
+        joint_origin: wp.array(dtype=mat44),
+        joint_axis: wp.array(dtype=vec3),
+        fixed_chain: wp.array(dtype=mat44),
+        link_mass: wp.array(dtype=scalar),
+        link_com: wp.array(dtype=vec3),
+        link_inertia: wp.array(dtype=mat33),
+        ee_com: wp.array(dtype=vec3),
+        # Data in:
+        q_in: wp.array2d(dtype=scalar),
+        qd_in: wp.array2d(dtype=scalar),
+        wrench_in: wp.array2d(dtype=scalar),
+        ee_mass_in: wp.array(dtype=scalar),
+        ee_inertia_in: wp.array(dtype=mat33),
+        ee_per_world: int,
+        # Data out:
+        qdd_out: wp.array2d(dtype=scalar),
+    ):
+        w = wp.tid()
+        Z = mat63()
+        P = mat63()
+        C = mat63()
+        M = vec6()
+        Iw = mat69()
+        T = wp.identity(n=4, dtype=scalar)
+        T6 = T
+        for j in range(6):
+            T = link_step(T, joint_origin[j], joint_axis[j], q_in[w, j])
+            R = rot(T)
+            Z[j] = R * joint_axis[j]
+            P[j] = pos(T)
+            m, c, I = world_body(R, pos(T), link_mass[j], link_com[j], link_inertia[j])  # noqa: E741
+            M[j] = m
+            C[j] = c
+            Iw = put_I(Iw, j, I)
+            T6 = T
+        for kk in range(4):
+            T = T * fixed_chain[kk]
+        e = w * ee_per_world
+        me, ce, Ie = world_body(rot(T), pos(T), ee_mass_in[e], ee_com[0], ee_inertia_in[e])
+        R6 = rot(T6)
+        m5, c5, I5 = world_body(R6, pos(T6), link_mass[5], link_com[5], link_inertia[5])
+        m5, c5, I5 = merge(m5, c5, I5, me, ce, Ie)
+        M[5] = m5
+        C[5] = c5
+        Iw = put_I(Iw, 5, I5)
+        qd = vec6()
+        wr = vec6()
+        for i in range(6):
+            qd[i] = qd_in[w, i]
+            wr[i] = wrench_in[w, i]
+        D, bias, tau = terms(Z, P, M, C, Iw, pos(T), qd, wr)
+        qdd = chol_solve(D, tau - bias)
+        for i in range(6):
+            qdd_out[w, i] = qdd[i]
+
+    name = f"fk_forward_dynamics_{precision}"
+    fk_forward_dynamics.__name__ = name
+    fk_forward_dynamics.__qualname__ = name
+    return wp.kernel(fk_forward_dynamics, module="unique", enable_backward=False)
+
+
+def _kinematics_funcs(precision: str):
+    from cfw_learn import Kinematics
+
+    return Kinematics.warp_funcs(precision)
 
 
 def _inertia33(value, name: str) -> np.ndarray:
@@ -353,6 +477,10 @@ class ForwardDynamics:
         self.ee_mass = float(ti.mass)
         self.ee_inertia = T_tcp_ft[:3, :3] @ ti.I @ T_tcp_ft[:3, :3].T
         self._ee_com = wp.array(com_tcp[None].astype(np_dt), dtype=t["vec3"], device=dev)
+        self._ee_default = (
+            torch.tensor([self.ee_mass], dtype=compute_dtype, device=self.device.torch),
+            torch.as_tensor(self.ee_inertia[None], dtype=compute_dtype, device=self.device.torch).contiguous(),
+        )
         self._empty_mass = wp.zeros(0, dtype=t["mat66"], device=dev)
         self._empty_bias = wp.zeros((0, 6), dtype=wp.float32 if np_dt == np.float32 else wp.float64, device=dev)
         log.debug(
@@ -360,7 +488,7 @@ class ForwardDynamics:
         )
 
     # -- helpers -----------------------------------------------------------------------------------
-    def _tensor(self, x, name: str, shape: tuple[int, ...], B: int) -> torch.Tensor:
+    def _tensor(self, x, name: str, shape: tuple[int, ...], B: int, validate: bool = True) -> torch.Tensor:
         if isinstance(x, torch.Tensor):
             t = x.detach()
         else:
@@ -368,30 +496,43 @@ class ForwardDynamics:
                 t = torch.as_tensor(np.asarray(x, dtype=np.float64))
             except (TypeError, ValueError) as e:
                 raise ValueError(f"{name} must be a numeric array of shape (B, {', '.join(map(str, shape))})") from e
-        if t.ndim == len(shape):
+        if t.ndim == len(shape) and B >= 0:
             t = t.expand(B, *shape)
-        if tuple(t.shape) != (B, *shape):
+        if B >= 0 and tuple(t.shape) != (B, *shape):
             want = f"({B}, {', '.join(map(str, shape))})"
             raise ValueError(f"{name} must have shape {want} (or {shape} to broadcast), got {tuple(t.shape)}")
         t = t.to(device=self.device.torch, dtype=self.compute_dtype)
-        if not bool(torch.isfinite(t).all()):
+        if validate and not bool(torch.isfinite(t).all()):
             bad = torch.nonzero(~torch.isfinite(t))[0].tolist()
             raise ValueError(f"{name} must be finite; {name}{bad} = {t[tuple(bad)].item()}")
         return t.contiguous()
 
-    def ee_tensors(self, B: int, ee_mass=None, ee_inertia=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-world end-effector mass ``(B,)`` and inertia ``(B, 3, 3)`` (model defaults where ``None``)."""
-        m = self._tensor(self.ee_mass if ee_mass is None else ee_mass, "ee_mass", (), B)
-        I = self._tensor(self.ee_inertia if ee_inertia is None else ee_inertia, "ee_inertia", (3, 3), B)  # noqa: E741
-        if bool((m <= 0).any()):
-            raise ValueError(f"ee_mass must be > 0 kg, got min {m.min().item()}")
-        if not torch.allclose(I, I.mT) or bool((eigh(I, eigenvectors=False)[:, 0] <= 0).any()):
-            raise ValueError("ee_inertia must be symmetric positive definite (kg·m²) in every world")
+    def _ee(self, B: int, ee_mass, ee_inertia, validate: bool) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """``(mass (B,) | (1,), inertia (B, 3, 3) | (1, 3, 3), per_world)``: the model's one when ``None``."""
+        if ee_mass is None and ee_inertia is None:
+            return self._ee_default[0], self._ee_default[1], 0
+        m, I = self.ee_tensors(B, ee_mass, ee_inertia, validate)  # noqa: E741
+        return m, I, 1
+
+    def ee_tensors(self, B: int, ee_mass=None, ee_inertia=None, validate: bool = True):
+        """Per-world end-effector mass ``(B,)`` and inertia ``(B, 3, 3)`` (model defaults where ``None``).
+
+        Raises:
+            ValueError: (with ``validate``) non-finite values, a mass <= 0 or an inertia that is not symmetric
+                positive definite (Sylvester's criterion on the leading minors).
+        """
+        m = self._tensor(self.ee_mass if ee_mass is None else ee_mass, "ee_mass", (), B, validate)
+        I = self._tensor(self.ee_inertia if ee_inertia is None else ee_inertia, "ee_inertia", (3, 3), B, validate)  # noqa: E741
+        if validate:
+            if bool((m <= 0).any()):
+                raise ValueError(f"ee_mass must be > 0 kg, got min {m.min().item()}")
+            if not _spd3(I):
+                raise ValueError("ee_inertia must be symmetric positive definite (kg·m²) in every world")
         return m, I
 
     # -- API ---------------------------------------------------------------------------------------
-    def __call__(self, q, qd, wrench, ee_mass=None, ee_inertia=None) -> torch.Tensor:
-        """Joint accelerations ``(B, 6)`` (rad/s²).
+    def __call__(self, q, qd, wrench, ee_mass=None, ee_inertia=None, validate: bool = True) -> torch.Tensor:
+        """Joint accelerations ``(B, 6)`` (rad/s²): one fused FK + FD kernel (no link frames in memory).
 
         Args:
             q: Joint positions ``(B, 6)`` (rad).
@@ -399,30 +540,54 @@ class ForwardDynamics:
             wrench: ``F = [f; τ]`` ``(B, 6)`` at the tcp, base-frame components (N, N·m).
             ee_mass: Optional per-world end-effector mass ``(B,)`` or scalar (kg).
             ee_inertia: Optional per-world end-effector inertia ``(B, 3, 3)`` or ``(3, 3)`` (tcp axes).
+            validate: Check shapes and values (one host synchronization per input on CUDA). ``False`` keeps the
+                shape checks and skips the value checks: the caller guarantees finite inputs (e.g. inside a
+                captured CUDA graph).
 
         Raises:
-            ValueError: wrong shapes, non-finite values or non-positive masses.
+            ValueError: wrong shapes, non-finite values or non-positive masses (with ``validate``).
         """
-        return self.terms(q, qd, wrench, ee_mass, ee_inertia, with_terms=False)[0]
+        qt, single = self._q(q, validate)
+        B = qt.shape[0]
+        qd_t = self._tensor(_batched(qd, single), "qd", (6,), B, validate)
+        w_t = self._tensor(_batched(wrench, single), "wrench", (6,), B, validate)
+        m, I, per_world = self._ee(B, ee_mass, ee_inertia, validate)  # noqa: E741
+        qdd = torch.empty((B, 6), dtype=self.compute_dtype, device=self.device.torch)
+        if B:
+            wp = warp_module()
+            t = self._types
+            origin, axis, fixed = self.kinematics.warp_arrays
+            wp.launch(
+                _fk_fd_kernel(self._precision),
+                dim=B,
+                inputs=[origin, axis, fixed, self._link_mass, self._link_com, self._link_inertia, self._ee_com,
+                        _arr(qt), _arr(qd_t), _arr(w_t), _arr(m), _arr(I, t["mat33"]), per_world],
+                outputs=[_arr(qdd)],
+                device=self.device.warp,
+            )  # fmt: skip
+        qdd = qdd.to(self.dtype)
+        return qdd[0] if single else qdd
 
     def terms(self, q, qd, wrench, ee_mass=None, ee_inertia=None, with_terms: bool = True):
         """``(q̈, D, C q̇)``: accelerations ``(B, 6)``, mass matrix ``(B, 6, 6)``, bias torques ``(B, 6)``.
 
         ``D`` and ``C q̇`` are ``None`` unless ``with_terms``. Arguments as in :meth:`__call__`.
         """
-        qt, single = self._q(q)
+        if not with_terms:
+            return self(q, qd, wrench, ee_mass, ee_inertia), None, None
+        qt, single = self._q(q, True)
         B = qt.shape[0]
         qd_t = self._tensor(_batched(qd, single), "qd", (6,), B)
         w_t = self._tensor(_batched(wrench, single), "wrench", (6,), B)
-        m, I = self.ee_tensors(B, ee_mass, ee_inertia)  # noqa: E741
-        frames = self.kinematics.fk(qt)
+        m, I, _ = self._ee(B, ee_mass, ee_inertia, True)  # noqa: E741
+        frames = self.kinematics.fk_jacobian(qt, validate=False)[0]
         out = self.from_frames(frames, qd_t, w_t, m, I, with_terms=with_terms)
         out = tuple(None if o is None else o.to(self.dtype) for o in out)
         if single:
             return tuple(None if o is None else o[0] for o in out)
         return out
 
-    def _q(self, q) -> tuple[torch.Tensor, bool]:
+    def _q(self, q, validate: bool) -> tuple[torch.Tensor, bool]:
         if isinstance(q, torch.Tensor):
             single = q.ndim == 1
             arr = q
@@ -433,7 +598,7 @@ class ForwardDynamics:
             arr = arr[None]
         if arr.ndim != 2:
             raise ValueError(f"q must have shape (B, 6) or (6,), got {tuple(arr.shape)}")
-        return self._tensor(arr, "q", (6,), arr.shape[0]), single
+        return self._tensor(arr, "q", (6,), arr.shape[0], validate), single
 
     def from_frames(
         self,
@@ -445,18 +610,16 @@ class ForwardDynamics:
         out: torch.Tensor | None = None,
         with_terms: bool = False,
     ):
-        """The kernel launch on prepared tensors (no validation): the hot path of the controller.
+        """The kernel launch on prepared link frames (no validation).
 
-        Results are in :attr:`compute_dtype`.
-
-        All tensors contiguous, on this device, in :attr:`compute_dtype`.
+        All tensors contiguous, on this device, in :attr:`compute_dtype`; results are in :attr:`compute_dtype`.
 
         Args:
             frames: ``T_base_frames`` ``(B, 11, 4, 4)`` from :attr:`kinematics` for the same ``q``.
             qd: Joint velocities ``(B, 6)``.
             wrench: Wrench at the tcp, base axes ``(B, 6)``.
-            ee_mass: End-effector mass ``(B,)``.
-            ee_inertia: End-effector inertia about its CoM, tcp axes ``(B, 3, 3)``.
+            ee_mass: End-effector mass ``(B,)``, or ``(1,)`` for every world.
+            ee_inertia: End-effector inertia about its CoM, tcp axes ``(B, 3, 3)``, or ``(1, 3, 3)``.
             out: Optional ``(B, 6)`` output tensor.
             with_terms: Also return ``D`` ``(B, 6, 6)`` and ``C q̇`` ``(B, 6)``.
 
@@ -472,17 +635,14 @@ class ForwardDynamics:
         if B == 0:
             return qdd, D, bias
         t = self._types
-
-        def arr(x: torch.Tensor, dtype=None):
-            return wp.from_torch(x, dtype=dtype, return_ctype=True)  # descriptor only: low launch overhead
-
         if with_terms:
             D = torch.empty((B, 6, 6), dtype=cdt, device=dev)
             bias = torch.empty((B, 6), dtype=cdt, device=dev)
-            mass_w, bias_w = arr(D, t["mat66"]), arr(bias)
+            mass_w, bias_w = _arr(D, t["mat66"]), _arr(bias)
         else:
             mass_w, bias_w = self._empty_mass, self._empty_bias
         kernel, _ = _fd_kernel(self._precision, with_terms)
+        per_world = int(ee_mass.shape[0] == B)
         wp.launch(
             kernel,
             dim=B,
@@ -492,16 +652,30 @@ class ForwardDynamics:
                 self._link_com,
                 self._link_inertia,
                 self._ee_com,
-                arr(frames, t["mat44"]),
-                arr(qd),
-                arr(wrench),
-                arr(ee_mass),
-                arr(ee_inertia, t["mat33"]),
+                _arr(frames, t["mat44"]),
+                _arr(qd),
+                _arr(wrench),
+                _arr(ee_mass),
+                _arr(ee_inertia, t["mat33"]),
+                per_world,
             ],
-            outputs=[arr(qdd), mass_w, bias_w],
+            outputs=[_arr(qdd), mass_w, bias_w],
             device=self.device.warp,
         )
         return qdd, D, bias
+
+
+def _arr(x: torch.Tensor, dtype=None):
+    """A Warp array descriptor of a torch tensor (no Warp array object: low launch overhead)."""
+    return warp_module().from_torch(x, dtype=dtype, return_ctype=True)
+
+
+def _spd3(I: torch.Tensor) -> bool:  # noqa: E741
+    """Whether every ``(…, 3, 3)`` matrix is symmetric positive definite (Sylvester: leading minors > 0)."""
+    if not torch.allclose(I, I.mT):
+        return False
+    a, b, d = I[..., 0, 0], I[..., 0, 1], I[..., 1, 1]
+    return bool(((a > 0) & (a * d - b * b > 0) & (torch.linalg.det(I) > 0)).all())
 
 
 def _batched(x, single: bool):

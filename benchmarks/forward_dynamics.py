@@ -7,14 +7,16 @@ Same process, same virtual model (``controllers.virtual_model`` of the KR10 with
 states. Rows:
 
 * ``warp_fd``       — the FD kernel on prepared link frames (CUDA: launches replayed from a CUDA graph);
-* ``warp_fk_fd``    — the public ``ForwardDynamics(q, q̇, F)`` path: input checks + FK kernel + FD kernel;
+* ``warp_fk_fd``    — the public ``ForwardDynamics(q, q̇, F)`` path: input checks + one fused FK+FD kernel;
+* ``warp_fk_fd_novalidate`` — the same with ``validate=False`` (shape checks only, no host sync);
 * ``warp_fd_mixed`` — float32 tensors, float64 compute (the default ``compute_dtype`` for float32), public path;
   the float32 rows of ``warp_fd``/``warp_fk_fd``/``torch_fd`` are pure float32 (``compute_dtype=float32``);
 * ``torch_fd``      — the same algorithm as batched torch ops on the same frames (``torch.linalg.cholesky``);
 * ``mujoco``        — a Python loop over ``mj_forward`` (qpos/qvel/xfrc_applied set per state, one core);
 * ``mujoco_c_only`` — ``mj_forward`` on one fixed state: the C cost without the Python binding overhead;
-* ``ctrl_*``        — full ``ComplianceController.step`` (fd mapping, RK4: 4 FK+FD per step) with the Warp
-  FD, the torch FD swapped in, and a per-world MuJoCo loop doing the same RK4 step.
+* ``ctrl_*``        — full ``ComplianceController.step`` (fd mapping, RK4: 4 FK+FD per step): the fused kernel
+  (``backend="kernel"``, one launch per cycle), the batched torch path with the Warp FD (``ctrl_warp``) and with
+  the torch FD swapped in, and a per-world MuJoCo loop doing the same RK4 step.
 
 Writes ``forward_dynamics.json`` to ``--out`` and prints a table.
 """
@@ -175,6 +177,8 @@ def bench_fd(fd_by_dtype, mj, n, rng, device, min_time, mujoco_max, rows):
         rows.append({"impl": "warp_fd", "dtype": name, "n": n, "s_per_call": t, "evals_per_s": n / t})
         t = timeit(lambda fd=fd, a=(qt, qdt, Ft): fd(*a), sync, min_time, max_reps=200)
         rows.append({"impl": "warp_fk_fd", "dtype": name, "n": n, "s_per_call": t, "evals_per_s": n / t})
+        t = timeit(lambda fd=fd, a=(qt, qdt, Ft): fd(*a, validate=False), sync, min_time, max_reps=200)
+        rows.append({"impl": "warp_fk_fd_novalidate", "dtype": name, "n": n, "s_per_call": t, "evals_per_s": n / t})
         t = timeit(lambda a=(fd, frames, qdt, Ft, m, I): torch_fd(*a), sync, min_time, max_reps=200)
         rows.append({"impl": "torch_fd", "dtype": name, "n": n, "s_per_call": t, "evals_per_s": n / t})
         if dtype == torch.float64:
@@ -241,8 +245,9 @@ def bench_controller(model, mj, n, device, dtype, min_time, mujoco_max, rows):
     name = "float32" if dtype == torch.float32 else "float64"
     rng = np.random.default_rng(7)
     q0 = Q_HOME + rng.uniform(-0.2, 0.2, (n, 6))
-    for impl in ("ctrl_warp", "ctrl_torch_fd"):
-        ctrl = ComplianceController(model, ComplianceConfig(), n_envs=n, device=device, dtype=dtype)
+    for impl in ("ctrl_kernel", "ctrl_warp", "ctrl_torch_fd"):
+        backend = "kernel" if impl == "ctrl_kernel" else "torch"
+        ctrl = ComplianceController(model, ComplianceConfig(backend=backend), n_envs=n, device=device, dtype=dtype)
         if impl == "ctrl_torch_fd":
             fd = ctrl.fd
             fd.from_frames = lambda frames, qd, F, m, I, fd=fd, **kw: (torch_fd(fd, frames, qd, F, m, I), None, None)
@@ -309,10 +314,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "forward_dynamics.json").write_text(json.dumps(info, indent=2) + "\n")
-    print(f"{'impl':<18}{'dtype':<12}{'n':>9}{'s/call':>12}{'rate/s':>14}")
+    print(f"{'impl':<24}{'dtype':<12}{'n':>9}{'s/call':>12}{'rate/s':>14}")
     for r in rows:
         rate = r.get("evals_per_s", r.get("env_steps_per_s"))
-        print(f"{r['impl']:<18}{r['dtype']:<12}{r['n']:>9}{r['s_per_call']:>12.3e}{rate:>14.3e}")
+        print(f"{r['impl']:<24}{r['dtype']:<12}{r['n']:>9}{r['s_per_call']:>12.3e}{rate:>14.3e}")
     return 0
 
 

@@ -51,17 +51,27 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from cfw_learn import Config, Device, RobotModel, check, eigh, load_kr10, mm, mv, pose_error, resolve_device
+from cfw_learn import Config, Device, RobotModel, check, load_kr10, mm, mv, pose_error, resolve_device
 
-from ._forward_dynamics import DEFAULT_LINK_INERTIA, DEFAULT_LINK_MASS, ForwardDynamics, virtual_model
+from ._forward_dynamics import DEFAULT_LINK_INERTIA, DEFAULT_LINK_MASS, _spd3
+from ._mapping import make_mapping
+from ._step_kernel import BAD_F_D, BAD_F_SENS, BAD_X_D, NONFINITE, FusedStep
 
-__all__ = ["ComplianceConfig", "ComplianceController", "ComplianceGains", "ComplianceState", "damped_pinv"]
+__all__ = [
+    "ComplianceConfig",
+    "ComplianceController",
+    "ComplianceGains",
+    "ComplianceState",
+    "CycleInputs",
+    "rotate_wrench",
+]
 
 log = logging.getLogger(__name__)
 
 MAPPINGS = ("fd", "jacobian")
 INTEGRATORS = ("rk4", "semi_implicit_euler")
 FRAMES = ("tool", "base")
+BACKENDS = ("auto", "torch", "kernel")
 
 
 def _finite(values) -> bool:
@@ -142,6 +152,13 @@ class ComplianceConfig(Config):
         dls_lambda: Maximum damping ``λ`` (reached at a singular value of 0).
         on_bad_input: ``"raise"`` (``ValueError`` naming the input) or ``"hold"`` (flag the world in
             ``state.fault`` and hold its command; no host synchronization, for loops on the GPU).
+        backend: The step's implementation: ``"torch"`` (batched tensor operations, the public seam below),
+            ``"kernel"`` (one fused Warp kernel per cycle, :mod:`controllers._step_kernel`: the same law, to
+            rounding), or ``"auto"`` (default): the kernel for one world — the real-time path: one launch instead
+            of ~400 small operations —, torch for a batch.
+        capturable: The step makes no host synchronization, so a loop that owns the controller can capture it in
+            a CUDA graph: inputs are checked on the device and bad worlds held (needs ``on_bad_input="hold"``),
+            nothing is logged from inside the step, and ``reset(mask=…)`` skips the limit check of ``q0``.
         gains: Initial gains of every world.
     """
 
@@ -161,6 +178,8 @@ class ComplianceConfig(Config):
     dls_threshold: float = 0.05
     dls_lambda: float = 0.05
     on_bad_input: str = "raise"
+    backend: str = "auto"
+    capturable: bool = False
     gains: ComplianceGains = field(default_factory=ComplianceGains)
 
     @property
@@ -188,11 +207,21 @@ class ComplianceConfig(Config):
         check(0 < self.velocity_scale <= 1, f"{c}.velocity_scale", self.velocity_scale, "in (0, 1]")
         check(_finite([self.limit_margin]) and self.limit_margin >= 0, f"{c}.limit_margin", self.limit_margin, ">= 0")
         check(self.on_bad_input in ("raise", "hold"), f"{c}.on_bad_input", self.on_bad_input, "'raise' or 'hold'")
+        check(self.backend in BACKENDS, f"{c}.backend", self.backend, f"one of {BACKENDS}")
+        check(
+            not self.capturable or self.on_bad_input == "hold",
+            f"{c}.on_bad_input",
+            self.on_bad_input,
+            "'hold' with capturable=True (raising needs a host synchronization)",
+        )
 
 
 @dataclass
 class ComplianceState:
     """Per-world state of the virtual robot (all tensors have the world index first).
+
+    Preallocated by :meth:`ComplianceController.reset` and written **in place** by every step, so a loop that
+    captured a step in a CUDA graph keeps seeing the live values.
 
     Attributes:
         q: Virtual joint positions = the last command ``(B, 6)`` (rad).
@@ -205,7 +234,7 @@ class ComplianceState:
         has_prev: Whether ``F_net`` holds a previous value for the PD derivative ``(B,)``.
         fault: Worlds held after bad input or a non-finite result, until :meth:`ComplianceController.reset`.
         limited: Worlds whose command was clipped by a joint position or velocity limit in the last step.
-        steps: Number of steps taken.
+        steps: Steps taken (a 0-d int64 tensor on the device, counted in place).
     """
 
     q: torch.Tensor
@@ -218,34 +247,38 @@ class ComplianceState:
     has_prev: torch.Tensor
     fault: torch.Tensor
     limited: torch.Tensor
-    steps: int = 0
+    steps: torch.Tensor
 
 
-def damped_pinv(J: torch.Tensor, threshold: float, lam: float) -> torch.Tensor:
-    """Damped least-squares inverse ``Jᵀ (J Jᵀ + λ² 1)⁻¹`` ``(B, 6, 6)``.
-
-    ``λ² = (1 − (σ_min/threshold)²) lam²`` below ``threshold`` and 0 above it (Nakamura–Hanafusa /
-    Maciejewski), so it is the exact inverse away from singularities.
-    """
-    ev, V = eigh(mm(J, J.mT))  # σ_i², ascending
-    ev = ev.clamp_min(0.0)
-    s2 = ev[..., :1]
-    lam2 = torch.where(s2 < threshold**2, (1.0 - s2 / threshold**2) * lam**2, torch.zeros_like(s2))
-    return mm(mm(J.mT, V / (ev + lam2)[..., None, :]), V.mT)
-
-
-def _rot6(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``[R a; R b]`` for 6-vectors ``w = [a; b]``."""
+def rotate_wrench(R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``[R a; R b]`` for 6-vectors ``w = [a; b]`` (a wrench or twist into the frame of ``R``'s columns)."""
     return torch.cat([mv(R, w[..., :3]), mv(R, w[..., 3:])], -1)
 
 
-class _Cycle:
-    """Inputs held over one cycle (zero-order hold) and the PD derivative of its first evaluation."""
+@dataclass
+class CycleInputs:
+    """The inputs of one cycle, held over it (zero-order hold), and what its first evaluation formed.
 
-    def __init__(self, X_d: torch.Tensor, F_sens: torch.Tensor, F_d: torch.Tensor):
-        self.X_d, self.F_sens, self.F_d = X_d, F_sens, F_d
-        self.D_term: torch.Tensor | None = None
-        self.first: dict[str, torch.Tensor] = {}
+    Made by :meth:`ComplianceController.begin_cycle`; :meth:`~ComplianceController.control_wrench` forms the PD
+    derivative at its first call and :meth:`~ComplianceController.derivative` records its first evaluation.
+
+    Attributes:
+        X_d: Desired tcp pose ``(B, 4, 4)`` (``None`` for laws that form their own pose error).
+        F_sens: Measured wrench ``(B, 6)`` (``wrench_frame`` axes).
+        F_d: Desired wrench ``(B, 6)`` (``wrench_frame`` axes).
+        F_net_prev: Net wrench of the previous cycle (gains frame) ``(B, 6)``.
+        has_prev: Whether ``F_net_prev`` is valid for the PD derivative ``(B,)``.
+        D_term: The PD derivative ``k_d ⊙ ΔF_net / Δt``, held over the cycle (set at the first evaluation).
+        first: The first evaluation's ``T`` (tcp pose), ``twist``, ``F_net``, ``F_ctrl`` and ``J``.
+    """
+
+    X_d: torch.Tensor | None
+    F_sens: torch.Tensor
+    F_d: torch.Tensor
+    F_net_prev: torch.Tensor
+    has_prev: torch.Tensor
+    D_term: torch.Tensor | None = None
+    first: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 class ComplianceController:
@@ -257,6 +290,15 @@ class ComplianceController:
         n_envs: Number of worlds ``B``.
         device: ``auto|cpu|cuda[:N]`` or a resolved :class:`~cfw_learn.Device`.
         dtype: ``torch.float64`` (default) or ``torch.float32``.
+
+    Attributes:
+        mapping: The mapping strategy (:class:`~controllers.ForwardDynamicsMapping` or
+            :class:`~controllers.JacobianMapping`).
+        kinematics: The one FK (:class:`cfw_learn.Kinematics`) of the arm with its tool.
+        stiffness, damping, kp, kd: Per-world gains ``(B, 6)`` in the gains frame (written in place by
+            :meth:`set_gains`; a captured loop may write them in place too).
+        mass, inertia, inertia_inv: Per-world virtual mass ``(B,)`` and rotational inertia ``(B, 3, 3)``.
+        q_lo, q_hi, qd_max: Joint position limits (minus ``limit_margin``) and speed limits ``(6,)``.
 
     Example::
 
@@ -277,18 +319,24 @@ class ComplianceController:
         self.config.validate()
         if not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.model = model or load_kr10()
         self.n_envs = n_envs
         self.device = resolve_device(device)
         self.dtype = dtype
         cfg, g = self.config, self.config.gains
-        vm = virtual_model(self.model, g.mass, g.inertia_matrix(), cfg.link_mass, cfg.link_inertia)
-        self.fd = ForwardDynamics(vm, self.device, dtype, compute_dtype=dtype)  # float32: the speed mode
-        self.kinematics = self.fd.kinematics
+        self.mapping = make_mapping(self)
+        if cfg.mapping == "fd":
+            self.kinematics = self.mapping.fd.kinematics
+        else:
+            from cfw_learn import Kinematics
+
+            self.kinematics = Kinematics(self.model, self.device, dtype)
         tk = {"dtype": dtype, "device": self.device.torch}
-        self._q_lo = torch.as_tensor(self.model.q_lower + cfg.limit_margin, **tk)
-        self._q_hi = torch.as_tensor(self.model.q_upper - cfg.limit_margin, **tk)
-        self._qd_max = torch.as_tensor(self.model.qd_max * cfg.velocity_scale, **tk)
+        self.q_lo = torch.as_tensor(self.model.q_lower + cfg.limit_margin, **tk)
+        self.q_hi = torch.as_tensor(self.model.q_upper - cfg.limit_margin, **tk)
+        self.qd_max = torch.as_tensor(self.model.qd_max * cfg.velocity_scale, **tk)
         self._eye4 = torch.eye(4, **tk)
         B = n_envs
         self.stiffness = torch.zeros(B, 6, **tk)
@@ -297,16 +345,31 @@ class ComplianceController:
         self.kd = torch.zeros(B, 6, **tk)
         self.mass = torch.ones(B, **tk)
         self.inertia = torch.eye(3, **tk).repeat(B, 1, 1)
-        self._inertia_inv = self.inertia.clone()
+        self.inertia_inv = self.inertia.clone()
         self._pd_reset = torch.zeros(B, dtype=torch.bool, device=self.device.torch)
         self.set_gains(g)
+        use_kernel = cfg.backend == "kernel" or (cfg.backend == "auto" and n_envs == 1)
+        self._fused = FusedStep(self) if use_kernel else None
         if abs(cfg.dt * cfg.iterations - cfg.cycle) > 1e-12 * cfg.cycle:
             log.info(
                 "virtual time runs %.3g× real time (dt_virtual·iterations/cycle)", cfg.dt * cfg.iterations / cfg.cycle
             )
 
-    # -- gains ---------------------------------------------------------------------------------------
-    def _envs(self, env_ids) -> torch.Tensor:
+    @property
+    def backend(self) -> str:
+        """The step's implementation in use: ``"kernel"`` (fused Warp kernel) or ``"torch"``."""
+        return "kernel" if self._fused is not None else "torch"
+
+    @property
+    def fd(self):
+        """The :class:`~controllers.ForwardDynamics` of the ``fd`` mapping."""
+        if self.config.mapping != "fd":
+            raise AttributeError("fd: the controller uses the jacobian mapping")
+        return self.mapping.fd
+
+    # -- boundary helpers ---------------------------------------------------------------------------
+    def env_ids(self, env_ids=None) -> torch.Tensor:
+        """World indices as a device tensor (all for ``None``); raises ``ValueError`` outside ``[0, B)``."""
         if env_ids is None:
             return torch.arange(self.n_envs, device=self.device.torch)
         ids = torch.as_tensor(env_ids, device=self.device.torch).long().reshape(-1)
@@ -327,6 +390,27 @@ class ComplianceController:
             raise ValueError(f"{name} must be finite, got {t.tolist()}")
         return t
 
+    def batch(self, x, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """``x`` as a ``(B, *shape)`` tensor of this dtype on this device (``shape`` broadcast); shape checks only.
+
+        Raises:
+            ValueError: not numeric, or neither ``shape`` nor ``(B, *shape)``.
+        """
+        B = self.n_envs
+        if isinstance(x, torch.Tensor):
+            t = x.detach().to(dtype=self.dtype, device=self.device.torch)
+        else:
+            try:
+                t = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.dtype, device=self.device.torch)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{name} must be a numeric array of shape ({B}, {shape})") from e
+        if tuple(t.shape) == shape:
+            t = t.expand(B, *shape)
+        if tuple(t.shape) != (B, *shape):
+            want = f"({B}, {', '.join(map(str, shape))})"
+            raise ValueError(f"{name} must have shape {want} or {shape}, got {tuple(t.shape)}")
+        return t
+
     def set_gains(
         self,
         gains: ComplianceGains | None = None,
@@ -343,12 +427,12 @@ class ComplianceController:
 
         Per-field arguments take shapes ``(6,)``/``(n, 6)`` (``mass``: ``()``/``(n,)``; ``inertia``:
         ``(3, 3)``/``(n, 3, 3)``) with ``n = len(env_ids)`` and override ``gains``. The PD derivative of the
-        changed worlds restarts (bumpless switching).
+        changed worlds restarts (bumpless switching). Written in place into the gain tensors.
 
         Raises:
             ValueError: invalid ids, shapes, or values (negative gains, non-positive or non-SPD inertia).
         """
-        ids = self._envs(env_ids)
+        ids = self.env_ids(env_ids)
         n = ids.numel()
         if gains is not None:
             gains.validate()
@@ -371,72 +455,91 @@ class ComplianceController:
             self.mass[ids] = t
         if inertia is not None:
             t = self._per_env(inertia, "inertia", (3, 3), n)
-            sym = torch.allclose(t, t.mT, atol=1e-12)
-            if not sym or bool((eigh(t, eigenvectors=False)[:, 0] <= 0).any()):
+            if not _spd3(t):
                 raise ValueError(f"inertia must be symmetric positive definite (kg·m²), got {t.tolist()}")
             self.inertia[ids] = t
-            self._inertia_inv[ids] = torch.linalg.inv(t)
+            self.inertia_inv[ids] = torch.linalg.inv(t)
         self._pd_reset[ids] = True
 
     # -- state ---------------------------------------------------------------------------------------
-    def _batch(self, x, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-        B = self.n_envs
-        if isinstance(x, torch.Tensor):
-            t = x.detach().to(dtype=self.dtype, device=self.device.torch)
-        else:
-            try:
-                t = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=self.dtype, device=self.device.torch)
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"{name} must be a numeric array of shape ({B}, {shape})") from e
-        if tuple(t.shape) == shape:
-            t = t.expand(B, *shape)
-        if tuple(t.shape) != (B, *shape):
-            want = f"({B}, {', '.join(map(str, shape))})"
-            raise ValueError(f"{name} must have shape {want} or {shape}, got {tuple(t.shape)}")
-        return t
+    def new_state(self) -> ComplianceState:
+        """Preallocated zero state of all worlds (at the identity pose; start it with :meth:`reset`)."""
+        B, tk = self.n_envs, {"dtype": self.dtype, "device": self.device.torch}
+        z6 = lambda: torch.zeros(B, 6, **tk)  # noqa: E731
+        flag = lambda: torch.zeros(B, dtype=torch.bool, device=self.device.torch)  # noqa: E731
+        steps = torch.zeros((), dtype=torch.int64, device=self.device.torch)
+        return ComplianceState(
+            z6(), z6(), z6(), self._eye4.repeat(B, 1, 1), z6(), z6(), z6(), flag(), flag(), flag(), steps
+        )
 
-    def reset(self, q0, env_ids=None, state: ComplianceState | None = None) -> ComplianceState:
-        """Start (or restart some worlds of) the virtual robot at joint positions ``q0`` at rest.
+    def reset(self, q0, env_ids=None, state: ComplianceState | None = None, mask=None) -> ComplianceState:
+        """Start (or restart some worlds of) the virtual robot at joint positions ``q0`` at rest, in place.
 
         Args:
             q0: ``(B, 6)`` or ``(6,)`` (or ``(len(env_ids), 6)`` when restarting some worlds), within limits.
             env_ids: Worlds to restart in ``state``; ``None`` restarts all.
-            state: Existing state to update in place; ``None`` creates one (then ``env_ids`` must be ``None``).
+            state: Existing state to update in place; ``None`` creates one (then ``env_ids``/``mask`` must be
+                ``None``).
+            mask: ``(B,)`` bool: restart these worlds with ``q0`` ``(6,)``/``(B, 6)`` — a masked write without
+                index tensors (no host synchronization when ``capturable``, which also skips the limit check).
 
         Raises:
             ValueError: ``q0`` has the wrong shape, is not finite or lies outside the joint limits.
         """
-        ids = self._envs(env_ids)
+        if mask is not None:
+            if state is None or env_ids is not None:
+                raise ValueError("mask needs an existing state and no env_ids")
+            return self._reset_masked(q0, state, mask)
+        ids = self.env_ids(env_ids)
         q0 = self._per_env(q0, "q0", (6,), ids.numel())
-        if bool(((q0 < self._q_lo) | (q0 > self._q_hi)).any()):
-            raise ValueError(
-                f"q0 must lie within the joint limits minus limit_margin: [{self._q_lo.tolist()}, "
-                f"{self._q_hi.tolist()}], got {q0.tolist()}"
-            )
+        self._check_limits(q0)
         if state is None:
             if env_ids is not None:
                 raise ValueError("env_ids needs an existing state")
-            B, tk = self.n_envs, {"dtype": self.dtype, "device": self.device.torch}
-            z6 = torch.zeros(B, 6, **tk)
-            flag = torch.zeros(B, dtype=torch.bool, device=self.device.torch)
-            state = ComplianceState(
-                q0.clone(), z6.clone(), z6.clone(), self._eye4.repeat(B, 1, 1), z6.clone(), z6.clone(),
-                z6.clone(), flag.clone(), flag.clone(), flag.clone(),
-            )  # fmt: skip
+            state = self.new_state()
         state.q[ids] = q0
         for t in (state.u, state.qd, state.twist, state.F_net, state.F_ctrl):
             t[ids] = 0.0
         state.has_prev[ids] = False
         state.fault[ids] = False
         state.limited[ids] = False
-        state.T_base_tcp[ids] = self.kinematics.fk(q0)[:, -1]
+        state.T_base_tcp[ids] = self.tcp_pose(q0, validate=False)
         return state
 
-    def tcp_pose(self, q) -> torch.Tensor:
-        """``T_base_tcp`` ``(B, 4, 4)`` of joint positions ``q`` (the one FK, :class:`cfw_learn.Kinematics`)."""
-        return self.kinematics.fk(q)[..., -1, :, :]
+    def _check_limits(self, q0: torch.Tensor) -> None:
+        if bool(((q0 < self.q_lo) | (q0 > self.q_hi)).any()):
+            raise ValueError(
+                f"q0 must lie within the joint limits minus limit_margin: [{self.q_lo.tolist()}, "
+                f"{self.q_hi.tolist()}], got {q0.tolist()}"
+            )
 
-    # -- the law -------------------------------------------------------------------------------------
+    def _reset_masked(self, q0, state: ComplianceState, mask) -> ComplianceState:
+        m = torch.as_tensor(mask, device=self.device.torch).to(torch.bool).reshape(-1)
+        if m.numel() != self.n_envs:
+            raise ValueError(f"mask must have {self.n_envs} entries, got {m.numel()}")
+        q = self.batch(q0, "q0", (6,))
+        if not self.config.capturable:
+            if not bool(torch.isfinite(q).all()):
+                raise ValueError(f"q0 must be finite, got {q.tolist()}")
+            self._check_limits(q[m])
+        state.q.copy_(torch.where(m[:, None], q, state.q))
+        for t in (state.u, state.qd, state.twist, state.F_net, state.F_ctrl):
+            t.masked_fill_(m[:, None], 0.0)
+        state.T_base_tcp.copy_(
+            torch.where(m[:, None, None], self.tcp_pose(q.contiguous(), validate=False), state.T_base_tcp)
+        )
+        for t in (state.has_prev, state.fault, state.limited):
+            t.masked_fill_(m, False)
+        return state
+
+    def tcp_pose(self, q, validate: bool = True) -> torch.Tensor:
+        """``T_base_tcp`` ``(B, 4, 4)`` of joint positions ``q`` (the one FK, :class:`cfw_learn.Kinematics`).
+
+        ``validate=False``: launch only (``q`` a finite ``(B, 6)`` tensor of this dtype and device).
+        """
+        return self.kinematics.fk_jacobian(q, validate=validate)[0][..., -1, :, :]
+
+    # -- the law (the public seam that drill, teaching, plastering and the envs build on) ----------
     def net_wrench(self, dX, twist, F_sens, F_d) -> torch.Tensor:
         """``F_net = K_r ⊙ ΔX_sub − b_r ⊙ Ẋ + F_sens + F_d`` ``(B, 6)``, all in the gains frame (Fig 3.3)."""
         F_sp = self.stiffness * dX
@@ -451,57 +554,49 @@ class ComplianceController:
             F_sp = torch.cat(parts, -1)
         return F_sp - self.damping * twist + F_sens + F_d
 
-    def _to_gains_frame(self, R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def to_gains_frame(self, R: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """A wrench ``(B, 6)`` from the wrench frame into the gains frame (``R = R_base_tcp``)."""
         cfg = self.config
         if cfg.wrench_frame == cfg.gains_frame:
             return w
-        return _rot6(R, w) if cfg.wrench_frame == "tool" else _rot6(R.mT, w)
+        return rotate_wrench(R, w) if cfg.wrench_frame == "tool" else rotate_wrench(R.mT, w)
 
-    def control_wrench(self, cyc: _Cycle, dX, twist_g, R) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(F_net, F_ctrl)`` in the gains frame; the PD derivative is formed at the first call of a cycle."""
-        F_net = self.net_wrench(dX, twist_g, self._to_gains_frame(R, cyc.F_sens), self._to_gains_frame(R, cyc.F_d))
+    def begin_cycle(self, state: ComplianceState, X_d, F_sens, F_d) -> CycleInputs:
+        """The cycle's held inputs (prepared tensors, no checks) with the PD memory of ``state``."""
+        return CycleInputs(X_d, F_sens, F_d, state.F_net, state.has_prev & ~self._pd_reset)
+
+    def control_wrench(self, cyc: CycleInputs, dX, twist_g, R) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(F_net, F_ctrl)`` in the gains frame; ``F_ctrl = k_p ⊙ F_net + D``, ``D`` formed at the first call."""
+        F_net = self.net_wrench(dX, twist_g, self.to_gains_frame(R, cyc.F_sens), self.to_gains_frame(R, cyc.F_d))
         if cyc.D_term is None:
-            prev = cyc.first["F_net_prev"]
-            use = cyc.first["has_prev"][:, None]
-            cyc.D_term = torch.where(use, self.kd * (F_net - prev) / self.config.cycle, torch.zeros_like(F_net))
+            use = cyc.has_prev[:, None]
+            cyc.D_term = torch.where(
+                use, self.kd * (F_net - cyc.F_net_prev) / self.config.cycle, torch.zeros_like(F_net)
+            )
         return F_net, self.kp * F_net + cyc.D_term
 
-    def _derivative(self, cyc: _Cycle, q: torch.Tensor, u: torch.Tensor):
-        """Right-hand side at ``(q, u)``: returns ``(qdot_of, udot)`` with ``qdot_of(u) = q̇``."""
+    def derivative(self, cyc: CycleInputs, q: torch.Tensor, u: torch.Tensor):
+        """Right-hand side of the virtual robot at ``(q, u)``: ``(qdot_of, u̇)`` with ``qdot_of(u) = q̇``.
+
+        FK and Jacobian (the one :class:`cfw_learn.Kinematics`, launch only), the pose error of Eq 3.11–3.15
+        against ``cyc.X_d``, the control wrench, and the mapping. Records the first evaluation in ``cyc.first``.
+        """
         cfg = self.config
-        frames, J = self.kinematics.fk_jacobian(q)
+        frames, J = self.kinematics.fk_jacobian(q, validate=False)
         T = frames[:, -1]
         R = T[:, :3, :3]
-        if cfg.mapping == "fd":
-            twist = mv(J, u)
-        else:
-            twist = u
+        twist = self.mapping.twist(J, u)
         if cfg.gains_frame == "tool":
             dX = pose_error(T, cyc.X_d, frame="e")
-            twist_g = _rot6(R.mT, twist)
+            twist_g = rotate_wrench(R.mT, twist)
         else:
             dX = pose_error(T, cyc.X_d, frame="base")
             twist_g = twist
         F_net, F_ctrl = self.control_wrench(cyc, dX, twist_g, R)
-        F_base = _rot6(R, F_ctrl) if cfg.gains_frame == "tool" else F_ctrl
+        F_base = rotate_wrench(R, F_ctrl) if cfg.gains_frame == "tool" else F_ctrl
         if "T" not in cyc.first:
             cyc.first.update(T=T, twist=twist, F_net=F_net, F_ctrl=F_ctrl, J=J)
-        if cfg.mapping == "fd":
-            qdd, _, _ = self.fd.from_frames(
-                frames.contiguous(), u.contiguous(), F_base.contiguous(), self.mass, self.inertia
-            )
-            if cfg.joint_damping > 0:
-                qdd = qdd - cfg.joint_damping * u
-            return (lambda v: v), qdd
-        # Jacobian mapping: Ẍ = I_r⁻¹ F_ctrl (base axes), q̇ = J⁺ Ẋ.
-        acc_lin = F_base[:, :3] / self.mass[:, None]
-        Iinv_base = mm(mm(R, self._inertia_inv), R.mT)
-        acc_rot = mv(Iinv_base, F_base[:, 3:])
-        udot = torch.cat([acc_lin, acc_rot], -1)
-        if cfg.joint_damping > 0:
-            udot = udot - cfg.joint_damping * u
-        Jp = damped_pinv(J, cfg.dls_threshold, cfg.dls_lambda)
-        return (lambda v: mv(Jp, v)), udot
+        return self.mapping.derivative(self, frames, J, R, u, F_base)
 
     def integrate(self, deriv, x: torch.Tensor, u: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """One virtual step of ``ẋ = qdot_of(u), u̇ = f(x, u)`` with the configured scheme."""
@@ -521,17 +616,65 @@ class ComplianceController:
 
     def limit_command(self, q_prev: torch.Tensor, q_new: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Clip ``q_new`` to the joint speed limits (per cycle) and the position limits; ``(q, limited)``."""
-        step = self._qd_max * self.config.cycle
-        dq = torch.maximum(torch.minimum(q_new - q_prev, step), -step)
-        q = torch.maximum(torch.minimum(q_prev + dq, self._q_hi), self._q_lo)
-        return q, (q != q_new).any(-1)
+        step = self.qd_max * self.config.cycle
+        dq_raw = q_new - q_prev
+        dq = torch.maximum(torch.minimum(dq_raw, step), -step)
+        q1 = q_prev + dq
+        q = torch.maximum(torch.minimum(q1, self.q_hi), self.q_lo)
+        return q, ((dq != dq_raw) | (q != q1)).any(-1)  # a clip, not the rounding of q_prev + (q_new − q_prev)
+
+    def commit(
+        self,
+        state: ComplianceState,
+        q_new: torch.Tensor,
+        u: torch.Tensor,
+        limited: torch.Tensor,
+        F_net: torch.Tensor,
+        first: dict[str, torch.Tensor] | None = None,
+        hold: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """End a cycle: hold faulted (and ``hold``) worlds, then write the state in place; returns ``q_cmd``.
+
+        Args:
+            state: The state (``q`` is still the previous command).
+            q_new: Limited new command ``(B, 6)``.
+            u: New integrated velocity ``(B, 6)``.
+            limited: Worlds clipped by a limit ``(B,)``.
+            F_net: Net wrench of the cycle's first evaluation ``(B, 6)`` (the next cycle's PD memory).
+            first: ``T``, ``twist``, ``F_ctrl`` of the first evaluation (``T_base_tcp``, ``twist``, ``F_ctrl`` of the
+                state); ``None`` leaves those untouched.
+            hold: Extra worlds to hold this cycle without faulting them (e.g. the drill's abort).
+        """
+        cfg = self.config
+        q0 = state.q
+        nonfinite = ~(torch.isfinite(q_new).all(-1) & torch.isfinite(u).all(-1))
+        if cfg.on_bad_input == "raise" and not cfg.capturable and bool(nonfinite.any()):
+            log.warning("non-finite virtual state in worlds %s: holding them", torch.nonzero(nonfinite)[:, 0].tolist())
+        fault = state.fault | nonfinite
+        held = fault if hold is None else fault | hold
+        q_new = torch.where(held[:, None], q0, q_new)
+        u = torch.where(held[:, None], 0.0, u)
+        if first is not None:  # first: they may alias the state (the jacobian mapping's twist is state.u)
+            state.T_base_tcp.copy_(first["T"])
+            state.twist.copy_(first["twist"])
+            state.F_ctrl.copy_(first["F_ctrl"])
+        state.F_net.copy_(torch.where(held[:, None], 0.0, F_net))
+        state.qd.copy_((q_new - q0) / cfg.cycle)
+        state.q.copy_(q_new)
+        state.u.copy_(u)
+        state.has_prev.copy_(~held)
+        state.limited.copy_(limited & ~held)
+        state.fault.copy_(fault)
+        state.steps += 1
+        self._pd_reset.zero_()
+        return state.q.clone()
 
     # -- input checks --------------------------------------------------------------------------------
     def check_inputs(self, state: ComplianceState, **named: torch.Tensor) -> torch.Tensor:
         """Worlds with non-finite inputs (or a non-rigid pose); raises in ``on_bad_input="raise"`` mode.
 
         Args:
-            state: The state (its ``fault`` is updated in ``"hold"`` mode).
+            state: The state (its ``fault`` is updated in place in ``"hold"`` mode).
             named: Batched inputs by name; ``(B, 4, 4)`` entries are also checked for a rigid transform.
 
         Returns:
@@ -577,43 +720,52 @@ class ComplianceController:
             ValueError: bad shapes; non-finite or non-rigid inputs when ``on_bad_input="raise"``.
         """
         cfg = self.config
-        X_d = self._batch(X_d, "X_d", (4, 4))
-        F_sens = self._batch(F_sens, "F_sens", (6,))
-        F_d = torch.zeros_like(F_sens) if F_d is None else self._batch(F_d, "F_d", (6,))
+        if self._fused is not None:
+            return self._step_fused(state, X_d, F_sens, F_d)
+        X_d = self.batch(X_d, "X_d", (4, 4))
+        F_sens = self.batch(F_sens, "F_sens", (6,))
+        F_d = torch.zeros_like(F_sens) if F_d is None else self.batch(F_d, "F_d", (6,))
         bad = self.check_inputs(state, X_d=X_d, F_sens=F_sens, F_d=F_d)
         if cfg.on_bad_input == "hold":  # keep the arithmetic finite; these worlds are held below
             X_d = torch.where(bad[:, None, None], self._eye4, X_d)
             F_sens = torch.where(bad[:, None], 0.0, F_sens)
             F_d = torch.where(bad[:, None], 0.0, F_d)
-        cyc = _Cycle(X_d, F_sens, F_d)
-        cyc.first.update(F_net_prev=state.F_net, has_prev=state.has_prev & ~self._pd_reset)
-        q0, u = state.q, state.u
-        q = q0
+        cyc = self.begin_cycle(state, X_d, F_sens, F_d)
+        q0 = state.q
+        q, u = q0, state.u
         for _ in range(cfg.iterations):
-            q, u = self.integrate(lambda x, v: self._derivative(cyc, x, v), q, u, cfg.dt)
+            q, u = self.integrate(lambda x, v: self.derivative(cyc, x, v), q, u, cfg.dt)
         q_new, limited = self.limit_command(q0, q)
-        if cfg.mapping == "fd":
-            u = torch.maximum(torch.minimum(u, self._qd_max), -self._qd_max)
-            at_hi = (q_new >= self._q_hi) & (u > 0)
-            at_lo = (q_new <= self._q_lo) & (u < 0)
-            u = torch.where(at_hi | at_lo, 0.0, u)
-        else:
-            J0 = cyc.first["J"]
-            u = torch.where(limited[:, None], mv(J0, (q_new - q0) / cfg.cycle), u)
-        nonfinite = ~(torch.isfinite(q_new).all(-1) & torch.isfinite(u).all(-1))
-        if cfg.on_bad_input == "raise" and bool(nonfinite.any()):
-            log.warning("non-finite virtual state in worlds %s: holding them", torch.nonzero(nonfinite)[:, 0].tolist())
-        fault = state.fault | nonfinite
-        state.fault = fault
-        q_new = torch.where(fault[:, None], q0, q_new)
-        u = torch.where(fault[:, None], 0.0, u)
-        state.qd = (q_new - q0) / cfg.cycle
-        state.q, state.u = q_new, u
-        f = cyc.first
-        state.T_base_tcp, state.twist, state.F_ctrl = f["T"], f["twist"], f["F_ctrl"]
-        state.F_net = torch.where(fault[:, None], 0.0, f["F_net"])
-        state.has_prev = ~fault
-        state.limited = limited & ~fault
-        state.steps += 1
-        self._pd_reset.zero_()
-        return q_new.clone()
+        u = self.mapping.settle(self, q0, q_new, u, limited, cyc.first["J"])
+        return self.commit(state, q_new, u, limited, cyc.first["F_net"], cyc.first)
+
+    def _staged(self, x, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """``x`` ready to be copied into a ``(B, *shape)`` staging buffer.
+
+        Tensors of that shape (or ``shape``) as they are (the copy converts dtype and device), anything else
+        through :meth:`batch`.
+        """
+        if isinstance(x, torch.Tensor) and (x.shape == shape or x.shape == (self.n_envs, *shape)):
+            return x
+        return self.batch(x, name, shape)
+
+    def _step_fused(self, state: ComplianceState, X_d, F_sens, F_d) -> torch.Tensor:
+        """The step as one fused kernel launch (``backend`` ``"kernel"``, or ``"auto"`` with one world)."""
+        k = self._fused
+        X_d = self._staged(X_d, "X_d", (4, 4))
+        F_sens = self._staged(F_sens, "F_sens", (6,))
+        F_d = None if F_d is None else self._staged(F_d, "F_d", (6,))
+        flags = k(state, X_d, F_sens, F_d)
+        if flags & (BAD_X_D | BAD_F_SENS | BAD_F_D):
+            per = k.bad_flags()
+            for name, bit, t in (("X_d", BAD_X_D, X_d), ("F_sens", BAD_F_SENS, F_sens), ("F_d", BAD_F_D, F_d)):
+                hit = np.nonzero(per & bit)[0]
+                if hit.size:
+                    i = int(hit[0])
+                    t = t.expand(self.n_envs, *t.shape[-2 if bit == BAD_X_D else -1 :])
+                    what = "a rigid transform (orthonormal R, last row 0 0 0 1)" if bit == BAD_X_D else "finite"
+                    raise ValueError(f"{name}[{i}] must be {what}, got {t[i].tolist()}")
+        if flags & NONFINITE and not self.config.capturable:
+            bad = np.nonzero(k.bad_flags() & NONFINITE)[0].tolist()
+            log.warning("non-finite virtual state in worlds %s: holding them", bad)
+        return k.q_cmd.clone()

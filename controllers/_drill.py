@@ -8,8 +8,8 @@ integrator, joint limits and input checks, restricted to the approach axis ``ẑ
    ``d_ref`` through ``m d̈ = k_p F_net + k_d ΔF_net/Δt``, ``F_net = K (d_ref − d) − b ḋ + F_sens·ẑ``;
 2. the target ``T_t = T_e0 · Trans(d ẑ0)`` (Eq 3.16) and the pose error ``ΔE`` of the actual tcp pose
    ``T_e`` (Eq 3.13–3.15) give ``q_ref = q_e + J(q_e)⁻¹ ΔE`` (Eq 3.17, damped least squares near
-   singularities). ``ΔE`` is taken against the fixed line of ``T_e0``, so errors never accumulate and the
-   tool moves only along its axis.
+   singularities), repeated from ``q_ref`` (``newton_steps``, default 2). ``ΔE`` is taken against the fixed
+   line of ``T_e0``, so errors never accumulate and the tool moves only along its axis.
 
 Power and force limiting (ISO/TS 15066, thesis §5.2): when ``‖f_sens‖`` exceeds ``abort_force`` the world
 is aborted: its command is held from that cycle on (``state.aborted``) until :meth:`DrillController.reset`.
@@ -24,8 +24,8 @@ import torch
 
 from cfw_learn import Config, Device, RobotModel, check, pose_error
 
-from ._compliance import ComplianceConfig, ComplianceController, ComplianceGains, ComplianceState, _Cycle, _rot6
-from ._compliance import damped_pinv as _damped_pinv
+from ._compliance import ComplianceConfig, ComplianceController, ComplianceGains, ComplianceState, rotate_wrench
+from ._dls import damped_pinv
 
 __all__ = ["DrillConfig", "DrillController", "DrillState"]
 
@@ -42,10 +42,14 @@ class DrillConfig(Config):
     Attributes:
         compliance: Structure and numerics; ``gains_frame`` must be ``"tool"`` (the drill axis is tool z).
         abort_force: Abort threshold on the magnitude of the measured force ``‖f_sens‖`` (N).
+        newton_steps: Steps of Eq 3.17 per cycle. One (the thesis's) leaves the second-order error of a
+            linearization, tens of nm per mm of feed; the second step, from the first one's estimate, puts the
+            command on the line to rounding (away from singularities, where the damping of ``J⁺`` holds it off).
     """
 
     compliance: ComplianceConfig = field(default_factory=lambda: ComplianceConfig(gains=_drill_gains()))
     abort_force: float = 50.0
+    newton_steps: int = 2
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field and value."""
@@ -58,6 +62,8 @@ class DrillConfig(Config):
         )
         ok = isinstance(self.abort_force, int | float) and math.isfinite(self.abort_force) and self.abort_force > 0
         check(ok, "DrillConfig.abort_force", self.abort_force, "a finite force > 0 N")
+        ok = isinstance(self.newton_steps, int) and not isinstance(self.newton_steps, bool) and self.newton_steps >= 1
+        check(ok, "DrillConfig.newton_steps", self.newton_steps, "an integer >= 1")
 
 
 @dataclass
@@ -113,7 +119,7 @@ class DrillController:
         """Start (or restart some worlds) at ``q0``; the tcp pose there becomes the drilling line ``T_e0``."""
         c = self.controller
         cs = c.reset(q0, env_ids, None if state is None else state.compliance)
-        ids = c._envs(env_ids)
+        ids = c.env_ids(env_ids)
         if state is None:
             B, tk = self.n_envs, {"dtype": c.dtype, "device": c.device.torch}
             z = torch.zeros(B, **tk)
@@ -140,29 +146,29 @@ class DrillController:
         """
         c, cfg = self.controller, self.controller.config
         cs = state.compliance
-        d_ref = c._batch(d_ref, "d_ref", ())
-        F_sens = c._batch(F_sens, "F_sens", (6,))
+        d_ref = c.batch(d_ref, "d_ref", ())
+        F_sens = c.batch(F_sens, "F_sens", (6,))
         inputs = {"d_ref": d_ref[:, None], "F_sens": F_sens}
         q_e = cs.q
         if q_meas is not None:
-            q_e = c._batch(q_meas, "q_meas", (6,))
+            q_e = c.batch(q_meas, "q_meas", (6,))
             inputs["q_meas"] = q_e
         bad = c.check_inputs(cs, **inputs)
         if cfg.on_bad_input == "hold":
             d_ref = torch.where(bad, 0.0, d_ref)
             F_sens = torch.where(bad[:, None], 0.0, F_sens)
             q_e = torch.where(bad[:, None], cs.q, q_e)
-        frames, J = c.kinematics.fk_jacobian(q_e)
+        frames, J = c.kinematics.fk_jacobian(q_e.contiguous(), validate=False)
         T_e = frames[:, -1]
         R = T_e[:, :3, :3]
-        F_tool = F_sens if cfg.wrench_frame == "tool" else _rot6(R.mT, F_sens)
+        F_tool = F_sens if cfg.wrench_frame == "tool" else rotate_wrench(R.mT, F_sens)
         aborted = state.aborted | (F_tool[:, :3].norm(dim=-1) > self.config.abort_force)
 
         # 1-DOF virtual dynamics with the controller's law, PD and integrator (tool frame = gains frame).
         F_axis = torch.zeros_like(F_tool)
         F_axis[:, 2] = F_tool[:, 2]
-        cyc = _Cycle(None, F_axis if cfg.wrench_frame == "tool" else _rot6(R, F_axis), torch.zeros_like(F_axis))
-        cyc.first.update(F_net_prev=cs.F_net, has_prev=cs.has_prev & ~c._pd_reset)
+        F_in = F_axis if cfg.wrench_frame == "tool" else rotate_wrench(R, F_axis)
+        cyc = c.begin_cycle(cs, None, F_in, torch.zeros_like(F_axis))
 
         def deriv(x: torch.Tensor, v: torch.Tensor):
             dX = torch.zeros_like(F_tool)
@@ -180,22 +186,22 @@ class DrillController:
         d = torch.where(stop, state.d, x[:, 0])
         d_dot = torch.where(stop, 0.0, v[:, 0])
 
-        # Eq 3.16–3.17: target on the drilling line, one Newton step from the actual joints.
+        # Eq 3.16–3.17: target on the drilling line, Newton steps from the actual joints onto it.
         T_t = state.T_e0.clone()
         T_t[:, :3, 3] = state.T_e0[:, :3, 3] + d[:, None] * state.T_e0[:, :3, 2]
-        dE = pose_error(T_e, T_t, frame="base")
-        q_ref = q_e + (_damped_pinv(J, cfg.dls_threshold, cfg.dls_lambda) @ dE[..., None])[..., 0]
+        q_ref = q_e
+        Tq, Jq = T_e, J
+        for k in range(self.config.newton_steps):
+            if k:
+                fr, Jq = c.kinematics.fk_jacobian(q_ref.contiguous(), validate=False)
+                Tq = fr[:, -1]
+            dE = pose_error(Tq, T_t, frame="base")
+            q_ref = q_ref + (damped_pinv(Jq, cfg.dls_threshold, cfg.dls_lambda) @ dE[..., None])[..., 0]
         q_cmd, limited = c.limit_command(cs.q, q_ref)
-        fault = cs.fault | ~torch.isfinite(q_cmd).all(-1)
-        hold = fault | aborted
-        q_cmd = torch.where(hold[:, None], cs.q, q_cmd)
-
-        cs.qd = (q_cmd - cs.q) / cfg.cycle
-        cs.q, cs.T_base_tcp, cs.fault = q_cmd, T_e, fault
-        cs.F_net = torch.where(hold[:, None], 0.0, cyc.first["F_net"])
-        cs.has_prev = ~hold
-        cs.limited = limited & ~hold
-        cs.steps += 1
-        c._pd_reset.zero_()
-        state.d, state.d_dot, state.f_axis, state.aborted = d, d_dot, F_tool[:, 2], aborted
-        return q_cmd.clone()
+        q_cmd = c.commit(cs, q_cmd, torch.zeros_like(q_cmd), limited, cyc.first["F_net"], hold=aborted)
+        cs.T_base_tcp.copy_(T_e)
+        state.d.copy_(d)
+        state.d_dot.copy_(d_dot)
+        state.f_axis.copy_(F_tool[:, 2])
+        state.aborted.copy_(aborted)
+        return q_cmd

@@ -109,7 +109,11 @@ class ButterworthLowpass:
             raise ValueError(f"x has batch shape {tuple(x.shape)}, the filter state {tuple(self.state.shape[:-2])}")
 
     def step(self, x: Any) -> Any:
-        """Filter one sample ``x (*batch)``; returns ``y (*batch)`` (transposed direct form II per section)."""
+        """Filter one sample ``x (*batch)``; returns ``y (*batch)`` (transposed direct form II per section).
+
+        The state is updated in place (a CUDA graph that captured the step keeps filtering), after all its
+        new values are formed from the old ones.
+        """
         if not _is_torch(x):
             x = np.asarray(x, float)
         self._ensure_state(x)
@@ -122,12 +126,9 @@ class ButterworthLowpass:
             out = b0 * y + z0
             new[i] = (b1 * y - a1 * out + z1, b2 * y - a2 * out)
             y = out
-        if _is_torch(x):
-            import torch
-
-            self.state = torch.stack([torch.stack(n, -1) for n in new], -2)
-        else:
-            self.state = np.stack([np.stack(n, -1) for n in new], -2)
+        for i, (n0, n1) in enumerate(new):
+            z[..., i, 0] = n0
+            z[..., i, 1] = n1
         return y
 
     def filter(self, x: Any) -> Any:

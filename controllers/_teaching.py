@@ -20,7 +20,7 @@ import torch
 
 from cfw_learn import matrix_to_pose7, rpy_to_matrix
 
-from ._compliance import ComplianceController, ComplianceGains, ComplianceState, _rot6
+from ._compliance import ComplianceController, ComplianceGains, ComplianceState, rotate_wrench
 
 __all__ = ["TeachingMode", "teaching_gains"]
 
@@ -63,7 +63,7 @@ class TeachingMode:
         self.teaching.validate()
         c = controller
         self.teaching_mask = torch.zeros(c.n_envs, dtype=torch.bool, device=c.device.torch)
-        self.hold_pose = c._eye4.repeat(c.n_envs, 1, 1)
+        self.hold_pose = torch.eye(4, dtype=c.dtype, device=c.device.torch).repeat(c.n_envs, 1, 1)
         self.record = record
         self._poses: list[torch.Tensor] = []
         self._masks: list[torch.Tensor] = []
@@ -77,7 +77,7 @@ class TeachingMode:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         c = self.controller
-        ids = c._envs(env_ids)
+        ids = c.env_ids(env_ids)
         c.set_gains(self.teaching if mode == "teach" else self.autonomous, ids)
         self.teaching_mask[ids] = mode == "teach"
         self.hold_pose[ids] = c.tcp_pose(state.q[ids])
@@ -108,18 +108,18 @@ class TeachingMode:
             ``q_cmd`` ``(B, 6)``.
         """
         c = self.controller
-        X_d = c._batch(X_d, "X_d", (4, 4))
-        F_sens = c._batch(F_sens, "F_sens", (6,))
-        F_d = torch.zeros_like(F_sens) if F_d is None else c._batch(F_d, "F_d", (6,))
+        X_d = c.batch(X_d, "X_d", (4, 4))
+        F_sens = c.batch(F_sens, "F_sens", (6,))
+        F_d = torch.zeros_like(F_sens) if F_d is None else c.batch(F_d, "F_d", (6,))
         inputs = {"F_sens": F_sens}
         q_act = state.q
         if q_meas is not None:
-            q_act = c._batch(q_meas, "q_meas", (6,))
+            q_act = c.batch(q_meas, "q_meas", (6,))
             inputs["q_meas"] = q_act
         bad = c.check_inputs(state, **inputs)
         q_act = torch.where(bad[:, None], state.q, q_act)
-        T_act = c.tcp_pose(q_act)
-        F_tool = F_sens if c.config.wrench_frame == "tool" else _rot6(T_act[:, :3, :3].mT, F_sens)
+        T_act = c.tcp_pose(q_act.contiguous(), validate=False)
+        F_tool = F_sens if c.config.wrench_frame == "tool" else rotate_wrench(T_act[:, :3, :3].mT, F_sens)
         F_tool = torch.where(bad[:, None], 0.0, F_tool)
         teach = self.teaching_mask
         X_eff = torch.where(teach[:, None, None], self.correction(T_act, F_tool), X_d)

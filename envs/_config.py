@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from cfw_learn import TOOLS, Config, check
+from controllers import ComplianceConfig
 
 __all__ = [
     "PARAM_NAMES",
@@ -31,6 +32,11 @@ PLANTS = ("analytic", "mujoco")
 ACTION_MODES = ("fixed", "variable", "residual")
 PROFILES = ("step", "ramp", "sine", "random")
 AUTORESET = ("same_step", "next_step")
+
+
+def _env_controller() -> ComplianceConfig:
+    # One evaluation per cycle (the cheapest scheme for many worlds); bad input holds a world (no host sync).
+    return ComplianceConfig(integrator="semi_implicit_euler", on_bad_input="hold")
 
 
 def _fin(*v) -> bool:
@@ -276,12 +282,14 @@ class ContactEnvConfig(Config):
         sine_amplitude: Amplitude of the ``sine`` profile as a fraction of the target.
         sine_frequency: Frequency of the ``sine`` profile (Hz).
         path_speed: Speed of the desired tcp along the surface (m/s).
-        episode_seconds: Episode length (s); truncation after ``episode_seconds / cycle`` steps.
-        cycle: Control cycle (s); RSI runs at 4 ms.
+        episode_seconds: Episode length (s); truncation after ``episode_seconds / controller.cycle`` steps.
         tool: Tool preset on the F/T sensor.
-        force_substitution: Remove the spring co-linear with ``F_d`` (§3.2.1).
-        mapping: Controller mapping (``"fd"`` or ``"jacobian"``).
-        integrator: Controller integrator (``"semi_implicit_euler"`` or ``"rk4"``).
+        controller: The :class:`~controllers.ComplianceConfig` of the one controller every world steps: its
+            ``cycle`` is the control cycle of the cell (RSI: 4 ms), and mapping, integrator (default here:
+            semi-implicit Euler, one evaluation per cycle), substitution and the other numerics are its own.
+            The env writes the gains every step (the action and ``lateral``; the rotational inertia is
+            ``lateral.inertia``), so ``controller.gains`` is not used. Gains and wrenches are in the tool frame
+            (the normal is tool z) and bad input holds the world (``on_bad_input="hold"``: no host sync).
         observe_stiffness: Put ``log10 K_e`` (normalized) into the observation (a known material).
         invalid_action: ``"raise"`` (``ValueError`` on NaN/inf actions) or ``"clip"`` (NaN → the range centre,
             ±inf → the bounds; counted in ``info["invalid_action"]``). Finite actions are always clipped to
@@ -306,11 +314,8 @@ class ContactEnvConfig(Config):
     sine_frequency: float = 2.0
     path_speed: float = 0.02
     episode_seconds: float = 1.0
-    cycle: float = 0.004
     tool: str = "sander"
-    force_substitution: bool = True
-    mapping: str = "fd"
-    integrator: str = "semi_implicit_euler"
+    controller: ComplianceConfig = field(default_factory=_env_controller)
     observe_stiffness: bool = True
     schedule: tuple[tuple[float, ...], ...] = ()
     residual_scale: float = 0.25
@@ -323,6 +328,26 @@ class ContactEnvConfig(Config):
     bounds: ImpedanceBounds = field(default_factory=ImpedanceBounds)
     lateral: LateralConfig = field(default_factory=LateralConfig)
     mujoco: MujocoConfig = field(default_factory=MujocoConfig)
+
+    @property
+    def cycle(self) -> float:
+        """The control cycle (s): ``controller.cycle``."""
+        return self.controller.cycle
+
+    @property
+    def integrator(self) -> str:
+        """``controller.integrator``."""
+        return self.controller.integrator
+
+    @property
+    def mapping(self) -> str:
+        """``controller.mapping``."""
+        return self.controller.mapping
+
+    @property
+    def force_substitution(self) -> bool:
+        """``controller.force_substitution``."""
+        return self.controller.force_substitution
 
     @property
     def max_steps(self) -> int:
@@ -342,7 +367,7 @@ class ContactEnvConfig(Config):
         check(self.action_mode in ACTION_MODES, "action_mode", self.action_mode, f"one of {ACTION_MODES}")
         check(self.profile in PROFILES, "profile", self.profile, f"one of {PROFILES}")
         _range("target_force", self.target_force)
-        for k in ("ramp_time", "sine_frequency", "episode_seconds", "cycle"):
+        for k in ("ramp_time", "sine_frequency", "episode_seconds"):
             _pos(k, getattr(self, k))
         check(
             _fin(self.sine_amplitude) and 0 <= self.sine_amplitude < 1,
@@ -352,13 +377,11 @@ class ContactEnvConfig(Config):
         )
         check(_fin(self.path_speed) and self.path_speed >= 0, "path_speed", self.path_speed, ">= 0 m/s")
         check(self.tool in TOOLS, "tool", self.tool, f"one of {sorted(TOOLS)}")
-        check(self.mapping in ("fd", "jacobian"), "mapping", self.mapping, "'fd' or 'jacobian'")
-        check(
-            self.integrator in ("semi_implicit_euler", "rk4"),
-            "integrator",
-            self.integrator,
-            "'semi_implicit_euler' or 'rk4'",
-        )
+        c = self.controller
+        check(isinstance(c, ComplianceConfig), "controller", type(c).__name__, "a controllers.ComplianceConfig")
+        for k in ("gains_frame", "wrench_frame"):
+            check(getattr(c, k) == "tool", f"controller.{k}", getattr(c, k), "'tool' (the normal is tool z)")
+        check(c.on_bad_input == "hold", "controller.on_bad_input", c.on_bad_input, "'hold' (worlds are held, no sync)")
         _pos("residual_scale", self.residual_scale)
         rows_ok = all(len(r) == 1 + len(PARAM_NAMES) and _fin(*r) for r in self.schedule)
         check(rows_ok, "schedule", self.schedule, f"rows (log10 K_e, {', '.join(PARAM_NAMES)}) of finite numbers")

@@ -17,13 +17,14 @@ Every random draw comes from the counter-based stream of the world (:mod:`envs._
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
 import torch
 
 from cfw_learn import Device, load_kr10, mv, resolve_device
-from controllers import Q_TOOL_DOWN, ButterworthLowpass, ComplianceConfig, ComplianceController, ComplianceGains
+from controllers import Q_TOOL_DOWN, ButterworthLowpass, ComplianceController, ComplianceGains
 
 from . import _rng
 from ._config import ContactEnvConfig
@@ -45,26 +46,8 @@ OBS_NAMES = (
 """Observation entries (all scaled to O(1); see docs/ENVS.md)."""
 
 _C_KE, _C_FT, _C_PROFILE, _C_NOISE = 1, 2, 3, 1 << 20  # RNG counter offsets per episode
-_STATE_FIELDS = ("q", "u", "qd", "T_base_tcp", "twist", "F_net", "F_ctrl", "has_prev", "fault", "limited")
 _OBS_CLIP = 10.0
 _SETTLE_BAND = 0.02
-
-
-class _LaunchOnly:
-    """Proxy of :class:`cfw_learn.Kinematics` whose ``fk_jacobian`` skips validation (no host sync).
-
-    The controller validates its inputs itself (``on_bad_input="hold"``); the per-evaluation finiteness
-    check in ``Kinematics.fk_jacobian`` would synchronize with the host and break CUDA-graph capture.
-    """
-
-    def __init__(self, kin):
-        self._kin = kin
-
-    def fk_jacobian(self, q, validate: bool = False, out=None):
-        return self._kin.fk_jacobian(q, validate=False, out=out)
-
-    def __getattr__(self, name):
-        return getattr(self._kin, name)
 
 
 class ContactBatch:
@@ -86,18 +69,11 @@ class ContactBatch:
         dev, dt = self.device.torch, torch.float64
         self.tk = tk = {"dtype": dt, "device": dev}
         self.space = ImpedanceSpace(cfg.bounds, dev, dt)
-        lat = cfg.lateral
-        gains = ComplianceGains(inertia=(lat.inertia,) * 3)
-        ccfg = ComplianceConfig(
-            cycle=cfg.cycle,
-            mapping=cfg.mapping,
-            integrator=cfg.integrator,
-            on_bad_input="hold",
-            force_substitution=cfg.force_substitution,
-            gains=gains,
-        )
+        # The env writes the gains every step (the action and the lateral impedance), and owns the step: the
+        # controller runs capturable (checks on the device, no host synchronization).
+        gains = ComplianceGains(inertia=(cfg.lateral.inertia,) * 3)
+        ccfg = dataclasses.replace(cfg.controller, gains=gains, capturable=True)
         self.ctrl = ComplianceController(load_kr10(cfg.tool), ccfg, n_envs=B, device=self.device, dtype=dt)
-        self.ctrl.kinematics = _LaunchOnly(self.ctrl.kinematics)
         self.q0 = torch.tensor(Q_TOOL_DOWN, **tk)
         self.state = self.ctrl.reset(self.q0)
         self.T0 = self.state.T_base_tcp[0].clone()
@@ -226,13 +202,7 @@ class ContactBatch:
 
     def _reset_controller(self, mask: torch.Tensor) -> None:
         """Masked restart of the controller state at ``q0`` at rest (in place, no host sync)."""
-        s = self.state
-        s.q.copy_(torch.where(mask[:, None], self.q0, s.q))
-        for t in (s.u, s.qd, s.twist, s.F_net, s.F_ctrl):
-            t.masked_fill_(mask[:, None], 0.0)
-        s.T_base_tcp.copy_(torch.where(mask[:, None, None], self.T0, s.T_base_tcp))
-        for t in (s.has_prev, s.fault, s.limited):
-            t.masked_fill_(mask, False)
+        self.ctrl.reset(self.q0, state=self.state, mask=mask)
 
     # -- task -----------------------------------------------------------------------------------------
     def force_reference(self, t: torch.Tensor) -> torch.Tensor:
@@ -389,21 +359,10 @@ class ContactBatch:
 
         wp = warp_module()
         self._g_action = torch.zeros(self.B, self.space.dim, **self.tk)
-        persist = {n: getattr(self.state, n) for n in _STATE_FIELDS}
-        fbuf = self.filter.state
 
-        def body():
+        def body():  # the controller, the plant and the filter write their state in place: nothing to copy back
             a = torch.nan_to_num(self._g_action, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1.0, 1.0)
-            out = self._advance(self._to_log(a))
-            for n, buf in persist.items():  # the controller rebinds its state tensors: copy back in place
-                new = getattr(self.state, n)
-                if new is not buf:
-                    buf.copy_(new)
-                    setattr(self.state, n, buf)
-            if self.filter.state is not fbuf:
-                fbuf.copy_(self.filter.state)
-                self.filter.state = fbuf
-            return out
+            return self._advance(self._to_log(a))
 
         self._capturing = True  # inside the graph the gains are written every step (no host decisions)
         side = torch.cuda.Stream(self.device.torch)

@@ -61,10 +61,8 @@ def loop_params(cfg: ContactEnvConfig, cases: list[LoopCase]) -> tuple[ContactPa
         b_s=2.0 * s.damping_ratio * math.sqrt(s.stiffness * s.mass), m_e=e.mass, K_e=K_e,
         b_e=2.0 * e.damping_ratio * np.sqrt(K_e * e.mass), b_1=0.0,
     )  # fmt: skip
-    loop = SampledLoop(
-        cycle=cfg.cycle,
-        integrator=cfg.integrator,
-        force_substitution=cfg.force_substitution,
+    loop = SampledLoop.for_controller(
+        cfg.controller,
         servo=ServoModel.pt2(cfg.servo.omega, cfg.servo.zeta),
         delay=1,
         hold="linear",

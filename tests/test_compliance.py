@@ -363,3 +363,95 @@ def test_contact_demo_writes_plot_and_metrics(tmp_path):
         assert w["first_contact_time"] is not None
     with pytest.raises(ValueError, match="seconds must be finite and > 0"):
         run_contact_demo("cpu", tmp_path, seconds=0.0)
+
+
+KERNEL_CASES = [
+    {"mapping": "fd", "integrator": "rk4"},
+    {"mapping": "fd", "integrator": "semi_implicit_euler", "gains_frame": "base", "wrench_frame": "base"},
+    {"mapping": "fd", "integrator": "rk4", "wrench_frame": "base", "force_substitution": False, "joint_damping": 0.7,
+     "iterations": 2},
+    {"mapping": "jacobian", "integrator": "rk4", "gains_frame": "base"},
+    {"mapping": "jacobian", "integrator": "semi_implicit_euler", "iterations": 3, "dt_virtual": 0.001},
+    {"mapping": "fd", "integrator": "rk4", "on_bad_input": "hold", "velocity_scale": 0.05},
+    {"mapping": "jacobian", "integrator": "rk4", "on_bad_input": "hold", "velocity_scale": 0.05},
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", KERNEL_CASES, ids=lambda c: "-".join(f"{v}" for v in c.values()))
+def test_fused_kernel_equals_the_batched_torch_path(case):
+    """The one-launch kernel (the real-time path) and the torch step: every state field to 1e-12 (float64)."""
+    rng = np.random.default_rng(8)
+    B, n = 4, 40
+    model = load_kr10("sander")
+    gains = random_gains(rng, B)
+    q0 = Q_MID + rng.uniform(-0.3, 0.3, (B, 6))
+    q0[3, 4] = 0.01  # next to the wrist singularity: the damped least squares are active there
+    dX = torch.tensor(rng.uniform(-0.05, 0.05, (B, 3)))
+    runs = {}
+    for backend in ("kernel", "torch"):
+        ctrl = ComplianceController(model, ComplianceConfig(backend=backend, **case), n_envs=B)
+        assert ctrl.backend == backend
+        for i, g in enumerate(gains):
+            ctrl.set_gains(g, [i])
+        st = ctrl.reset(torch.tensor(q0))
+        X = st.T_base_tcp.clone()
+        X[:, :3, 3] += dX
+        F = torch.tensor(np.random.default_rng(9).uniform(-10, 10, (n, B, 6)))
+        F_d = torch.tensor(np.random.default_rng(10).uniform(-5, 5, (B, 6)))
+        trace = []
+        for k in range(n):
+            Xk, Fk = X, F[k]
+            if case.get("on_bad_input") == "hold" and k in (10, 15):
+                Xk, Fk = X.clone(), F[k].clone()
+                if k == 10:
+                    Fk[1, 2] = math.nan
+                else:
+                    Xk[2, :3, :3] *= 1.01
+            q = ctrl.step(st, Xk, Fk, F_d)
+            if k == 20:  # a gain change restarts the PD derivative of that world in both paths
+                ctrl.set_gains(gains[0], [3])
+            trace.append([q.clone()] + [getattr(st, f.name).clone() for f in dataclasses.fields(st)])
+        runs[backend] = trace
+    names = ["q_cmd"] + [f.name for f in dataclasses.fields(st)]
+    for k, (a, b) in enumerate(zip(runs["kernel"], runs["torch"], strict=True)):
+        for name, x, y in zip(names, a, b, strict=True):
+            # commands (rad) to 1e-12, wrenches to 1e-12 of their size, rates (u, qd, twist) to 1e-12 per cycle:
+            # near the wrist singularity cond(D) ~ 1e6 turns rounding differences of one solve into ~1e-12 rad/s
+            y = y.double().numpy()
+            tol = (
+                1e-12 * max(1.0, float(np.abs(y).max())) / (ctrl.config.cycle if name in ("qd", "u", "twist") else 1.0)
+            )
+            np.testing.assert_allclose(x.double().numpy(), y, rtol=0, atol=tol, err_msg=f"{name} at step {k}")
+    if case.get("on_bad_input") == "hold":
+        assert runs["kernel"][-1][names.index("fault")].tolist() == [False, True, True, False]
+    if case.get("velocity_scale"):
+        assert any(bool(r[names.index("limited")].any()) for r in runs["kernel"]), "the speed limit was not hit"
+
+
+def test_auto_backend_and_kernel_input_errors():
+    """One world steps the fused kernel; bad input raises its named error there too and leaves the state."""
+    one = ComplianceController(load_kr10(), n_envs=1)
+    assert one.backend == "kernel" and ComplianceController(load_kr10(), n_envs=2).backend == "torch"
+    assert ComplianceController(load_kr10(), ComplianceConfig(backend="torch"), n_envs=1).backend == "torch"
+    for ctrl in (one, ComplianceController(load_kr10(), ComplianceConfig(backend="kernel"), n_envs=3)):
+        st = ctrl.reset(Q_MID)
+        X, F = st.T_base_tcp.clone(), torch.zeros(ctrl.n_envs, 6, dtype=torch.float64)
+        ctrl.step(st, X, F)
+        before = {f.name: getattr(st, f.name).clone() for f in dataclasses.fields(st)}
+        i = ctrl.n_envs - 1
+        F_nan = F.clone()
+        F_nan[i, 2] = math.nan
+        with pytest.raises(ValueError, match=rf"F_sens\[{i}\] must be finite"):
+            ctrl.step(st, X, F_nan)
+        X_bad = X.clone()
+        X_bad[i, :3, :3] *= 1.01
+        with pytest.raises(ValueError, match=rf"X_d\[{i}\] must be a rigid transform"):
+            ctrl.step(st, X_bad, F)
+        with pytest.raises(ValueError, match=r"F_d\[0\] must be finite"):
+            ctrl.step(st, X, F, torch.full((ctrl.n_envs, 6), math.inf, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"F_sens must have shape"):
+            ctrl.step(st, X, torch.zeros(5))
+        for name, t in before.items():
+            assert torch.equal(getattr(st, name), t), f"{name} changed by a rejected step"
+        q = ctrl.step(st, X[0], F[0])  # unbatched inputs broadcast to every world
+        assert q.shape == (ctrl.n_envs, 6) and int(st.steps) == 2

@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 import envs
+from controllers import ComplianceConfig
 from envs import ContactEnvConfig, ContactImpedanceEnv, ContactImpedanceVectorEnv, SB3VecEnv
 
 
@@ -139,7 +140,7 @@ def test_fixed_mode_latches_first_action():
         ({"plant": "bullet"}, "plant"),
         ({"action_mode": "sometimes"}, "action_mode"),
         ({"target_force": (20.0, 10.0)}, "target_force"),
-        ({"cycle": -0.004}, "cycle"),
+        ({"controller": ComplianceConfig(cycle=-0.004)}, "cycle"),
         ({"invalid_action": "ignore"}, "invalid_action"),
     ],
 )

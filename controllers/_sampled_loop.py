@@ -44,11 +44,12 @@ from typing import Any
 import numpy as np
 import scipy.signal
 
-from ._contact_model import ContactParams, DiscreteLTI, StateSpace, contact_state_space
+from ._contact_model import ContactParams, DiscreteLTI, StateSpace, adjusted_state_space, contact_state_space
 from ._servo import ServoModel
 
 __all__ = [
     "LOOP_STRUCTURES",
+    "LoopPlant",
     "SampledLoop",
     "ke_max",
     "sampled_gain_margin",
@@ -197,7 +198,7 @@ class _Lift:
             As, Bs, Cs = loop.servo.state_space(shape)
             ns = As.shape[-1]
             As, Bs, Cs = (a.reshape(B, *a.shape[len(shape) :]) for a in (As, Bs, Cs))
-            m_e, K_e, b_e, K_s, b_s = (flat(getattr(p, f)) for f in ("m_e", "K_e", "b_e", "K_s", "b_s"))
+            K_e = flat(p.K_e)
             spring = loop.contact == "spring"
             npl = ns + (0 if spring else 2)
             A = np.zeros((B, npl, npl))
@@ -211,17 +212,19 @@ class _Lift:
                     Cy[:, 0, :ns] = K_e[:, None] * Cs[:, 0]
                 else:
                     Dy[:, 0, 0] = K_e
-            else:
-                ie = ns  # observable canonical form of X_e/X_r (Eq 3.36); x_e is its first state
-                A[:, ie, ie], A[:, ie, ie + 1], A[:, ie + 1, ie] = -(b_s + b_e) / m_e, 1.0, -(K_s + K_e) / m_e
-                bx = np.stack([b_s / m_e, K_s / m_e], -1)  # input x_r
-                Cy[:, 0, ie] = -K_s
+            else:  # the adjusted model (Eq 3.35–3.37) driven by x_r; the sensor reads y = K_s (x_r − x_e)
+                fields = ("m_r", "K_r", "b_r", "m_s", "K_s", "b_s", "m_e", "K_e", "b_e", "b_1")
+                ad = adjusted_state_space(ContactParams(**{f: flat(getattr(p, f)) for f in fields}))
+                Ae, Be, Ce, De = ad.A, ad.B[:, :, 0], -ad.C[:, 1], -ad.D[:, 1, 0]  # Eq 3.37's F_s = −y
+                ie = ns
+                A[:, ie:, ie:] = Ae
+                Cy[:, 0, ie:] = Ce
                 if ns:
-                    A[:, ie : ie + 2, :ns] = bx[:, :, None] * Cs  # x_r = C_s x_s
-                    Cy[:, 0, :ns] = K_s[:, None] * Cs[:, 0]
+                    A[:, ie:, :ns] = Be[:, :, None] * Cs  # x_r = C_s x_s
+                    Cy[:, 0, :ns] = De[:, None] * Cs[:, 0]
                 else:
-                    Bm[:, ie : ie + 2, 0] = bx
-                    Dy[:, 0, 0] = K_s
+                    Bm[:, ie:, 0] = Be
+                    Dy[:, 0, 0] = De
             self.q_row_plant = Cs[:, 0] if ns else None
         else:
             pp = ContactParams(**{f: flat(getattr(p, f)) for f in ("m_r", "K_r", "b_r", "m_s", "K_s", "b_s", "m_e",
@@ -585,3 +588,45 @@ def _servo_index(servo: ServoModel, shape: tuple[int, ...], sel: np.ndarray):
         return ()
     full = np.broadcast_to(np.arange(int(np.prod(servo.batch_shape))).reshape(servo.batch_shape), shape).reshape(-1)
     return np.unravel_index(full[sel], servo.batch_shape)
+
+
+class LoopPlant:
+    """The plant of a :class:`SampledLoop` stepped in time by any controller: commands in, sensor forces out.
+
+    The same one-cycle map as the stability analysis without its controller rows: the command line (delay and
+    interpolation), the servo, the contact (sensor + environment, or the rigid spring), the filter. A 6-DOF
+    controller drives it with its command along the contact normal (e.g. the tcp position of ``q_cmd``, relative
+    to the surface) and reads back the filtered force: the controller tests and the contact demo use it, so the
+    contact they regulate is the model the stability functions analyse. Batched over ``p`` (numpy, float64).
+
+    Args:
+        p: Parameters of the contact (``m_r, K_r, b_r, b_1`` are not used: the controller is outside).
+        loop: Timing, servo, contact and filter (``structure="adjusted"``).
+    """
+
+    def __init__(self, p: ContactParams, loop: SampledLoop):
+        _check_p(p, loop)
+        if loop.structure != "adjusted":
+            raise ValueError("LoopPlant drives the adjusted structure: a position command into the servo")
+        self.shape = _shape(p, loop)
+        self._lift = _Lift(p, loop, self.shape)
+        self.z = np.zeros((self._lift.B, self._lift.N))
+
+    def reset(self) -> None:
+        """At rest, touching the surface with zero force."""
+        self.z[:] = 0.0
+
+    def step(self, command) -> tuple[np.ndarray, np.ndarray]:
+        """One cycle with the new command ``(B,)`` (m, positive into the surface).
+
+        Returns:
+            ``(measured, true)`` ``(B,)``: the (filtered) force the controller reads next cycle and the sensor
+            spring force at the end of the cycle (N, positive pressing).
+        """
+        lift = self._lift
+        c = np.broadcast_to(np.asarray(command, float), (lift.B,))
+        il, L = lift.idx["line"].start, lift.L
+        self.z[:, il + 1 : il + L] = self.z[:, il : il + L - 1].copy()
+        self.z[:, il] = c
+        self.z = np.einsum("bij,bj->bi", lift.P, self.z)
+        return self.z[:, lift.idx["y"].start].copy(), np.einsum("bi,bi->b", lift.c_out, self.z)

@@ -1,13 +1,18 @@
 """Kinesthetic teaching mode, thesis §4.1 (Eq 4.1–4.2): hand-guiding a stiff industrial arm.
 
 A mode of the one :class:`~controllers.ComplianceController`: per world it switches between the
-*autonomous* gain set and a user-friendly *teaching* set (default: no spring, no damper — the
-friction-less motion ``F_sens = I_r Ẍ``, with ``I_r`` the chosen tool inertia). In teaching the desired
-pose is corrected every cycle from the **actual** pose by the motion the sensed wrench produces in one
-cycle (Eq 4.1, per axis ``ΔX_i = ½ F_sens,i / I_r,i ΔT²``, in the tool frame, rotation part as
+*autonomous* gain set and a user-friendly *teaching* impedance (:func:`teaching_gains`: the autonomous
+spring with a damper chosen by its damping ratio, the same tool inertia ``I_r``). The impedance "pushes the
+robot to the desired position" (§4.1), and in teaching that desired pose is corrected every cycle from the
+**actual** pose by the motion the sensed wrench produces in one cycle of friction-less motion
+``F_sens = I_r Ẍ`` (Eq 4.1, per axis ``ΔX_i = ½ F_sens,i / I_r,i ΔT²``, in the tool frame, rotation part as
 roll-pitch-yaw), ``T_base^desired = T_base^actual · ΔT(ΔX)`` (Eq 4.2 with the correction expressed in the
-actual tool frame), force control is off, and the actual tool pose is recorded for programming by
-demonstration.
+actual tool frame). So the spring does not pull the operator back: the tool moves like the free inertia
+``I_r`` (with damping ``0``) or with the teaching damper, and stays where it is released; without the
+correction the same impedance would spring back to the pose where teaching began. Eq 4.1 covers the
+acceleration of a cycle, not the motion ``v ΔT`` the tool already has: the spring pulls that back, which acts as
+a damper ``K ΔT / 2`` on top of the teaching one (2 N·s/m at 1000 N/m, 0.1 N·m·s/rad at 50 N·m/rad, 4 ms).
+Force control is off, and the actual tool pose is recorded for programming by demonstration.
 
 Switching is bumpless: the virtual joint state carries over, the PD derivative restarts, and on every
 switch the current pose is latched as :attr:`TeachingMode.hold_pose` — give it as ``X_d`` after returning to
@@ -15,6 +20,8 @@ autonomous mode and the arm stays where the operator left it.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -27,15 +34,17 @@ __all__ = ["TeachingMode", "teaching_gains"]
 MODES = ("auto", "teach")
 
 
-def teaching_gains(autonomous: ComplianceGains, damping=(0.0,) * 6) -> ComplianceGains:
-    """The teaching set of Eq 4.1: no stiffness, ``damping`` (default none), the same ``I_r`` and PD."""
-    return ComplianceGains(
-        stiffness=(0.0,) * 6,
-        damping=tuple(damping),
-        mass=autonomous.mass,
-        inertia=autonomous.inertia,
-        kp=autonomous.kp,
-        kd=autonomous.kd,
+def teaching_gains(autonomous: ComplianceGains, damping_ratio: float = 1.0) -> ComplianceGains:
+    """The teaching impedance of §4.1: the autonomous stiffness, damping ``2 ζ sqrt(K I_r,i)`` per axis.
+
+    Args:
+        autonomous: The autonomous set (stiffness, ``I_r`` and PD are kept).
+        damping_ratio: ``ζ`` of the teaching damper; ``0`` gives the friction-less motion of Eq 4.1 exactly.
+    """
+    if not (math.isfinite(damping_ratio) and damping_ratio >= 0):
+        raise ValueError(f"damping_ratio must be finite and >= 0, got {damping_ratio!r}")
+    return ComplianceGains.critically_damped(
+        autonomous.stiffness, autonomous.mass, autonomous.inertia, damping_ratio, kp=autonomous.kp, kd=autonomous.kd
     )
 
 

@@ -117,8 +117,8 @@ def test_experiment_sampled_stability_quick(tmp_path):
         assert (ctx.out / f).read_bytes()[:8] == PNG, f
     kf = res.metrics["kf_max"]
     cont, zoh = kf["2 springs / continuous (thesis)"], kf["2 springs / 3-mass, sampled (ZOH)"]
-    assert cont["stiffer_wider"] and cont["slower_wider"], cont  # the thesis's claims in its own model
-    assert not zoh["stiffer_wider"], zoh  # sampling reverses "stiffer is more stable"
+    assert cont["stiffer_wider"] == cont["slower_wider"] == "holds", cont  # the thesis's claims in its own model
+    assert zoh["stiffer_wider"] == "reversed", zoh  # sampling reverses "stiffer is more stable"
     p = ctl.thesis_contact_cases(2)["matched"]
     np.testing.assert_allclose(cont["matched"], ctl.kf_max(p).K_max, rtol=1e-12)
     assert 1.5 < cont["matched"] / zoh["matched"] < 2.0

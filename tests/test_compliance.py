@@ -1,9 +1,10 @@
 """ComplianceController: closed-form impedance, force regulation on springs, substitution, batching, limits.
 
 References are independent of the controller: the closed-form step response of ``m ẍ + b ẋ + K x = K x_d``
-(and the scipy transfer function with the PD), a linear spring ``F = K_e · penetration`` along the tool
-axis (the 1-DOF plant: an ideal position-controlled robot, tcp = FK(q_cmd)), and the static balance of
-§3.2.1 for the unsubstituted spring.
+(and the scipy transfer function with the PD), the static balance of §3.2.1 for the unsubstituted spring, and
+the 1-DOF sampled loop model of the normal axis. Contact runs the 6-DOF controller on the one contact model
+(``controllers.LoopPlant``: the commanded tcp along the normal, the servos, the sensor and environment), lag-free
+on a spring or behind the thesis-like joint servos.
 """
 
 from __future__ import annotations
@@ -23,9 +24,14 @@ from controllers import (
     ComplianceConfig,
     ComplianceController,
     ComplianceGains,
+    LoopPlant,
+    SampledLoop,
+    ServoModel,
     contact_gains,
+    contact_params,
     damped_pinv,
     run_contact_demo,
+    sampled_step_response,
 )
 
 Q_MID = np.array([0.3, -1.3, 1.7, 0.2, 1.0, 0.4])
@@ -103,50 +109,69 @@ def test_pd_gains_match_their_transfer_function():
     np.testing.assert_allclose(y, ref, rtol=0, atol=0.005, err_msg="PD on the net wrench vs its closed loop")
 
 
-def spring_contact(ctrl, n, K_e, F_d, X_d=None, gap=0.005):
-    """The 1-DOF plant: a linear spring along the start approach axis, reacting to FK(q_cmd)."""
+def contact_run(ctrl, n, K_e, F_d, loop, X_d=None):
+    """The 6-DOF controller on the one contact model (LoopPlant) along the start approach axis, from touching.
+
+    The plant reads the commanded tcp along the normal; the measured force acts on the tool along −z_tool.
+    Returns the true contact force ``(n, B)`` and the last ``F_sens``.
+    """
     st = ctrl.reset(torch.tensor(Q_TOOL_DOWN, dtype=torch.float64))
     T0 = st.T_base_tcp.clone()
-    nrm = T0[:, :3, 2]
-    p_s = T0[:, :3, 3] + gap * nrm
+    nrm, p_s = T0[:, :3, 2], T0[:, :3, 3]
     X_d = T0 if X_d is None else X_d(T0, p_s, nrm)
-    K_e = torch.as_tensor(K_e, dtype=torch.float64)
+    b = ctrl.damping[:, 2].numpy()
+    plant = LoopPlant(contact_params(np.asarray(K_e, float), b).replace(m_r=ctrl.mass.numpy()), loop)
     F_sens = torch.zeros(ctrl.n_envs, 6, dtype=torch.float64)
     f = []
     for _ in range(n):
         T = ctrl.tcp_pose(ctrl.step(st, X_d, F_sens, F_d))
-        pen = ((T[:, :3, 3] - p_s) * nrm).sum(-1).clamp_min(0.0)
-        F_sens = torch.zeros_like(F_sens)
-        F_sens[:, :3] = (T[:, :3, :3].mT @ (-(K_e * pen)[:, None] * nrm)[..., None])[..., 0]
-        f.append((K_e * pen).numpy())
+        meas, true = plant.step(((T[:, :3, 3] - p_s) * nrm).sum(-1).numpy())
+        F_sens = torch.zeros_like(F_sens)  # F_sens in tool axes; the environment's force is along −z_tool
+        F_sens[:, :3] = (T[:, :3, :3].mT @ (-torch.as_tensor(meas)[:, None] * nrm)[..., None])[..., 0]
+        f.append(true)
     return np.array(f), F_sens
 
 
-def test_contact_force_regulation_one_gain_set():
-    stiff = [1e3, 1e4, 1e5]
-    ctrl = ComplianceController(load_kr10("drill"), ComplianceConfig(gains=contact_gains()), n_envs=3)
+LAG_FREE_SPRING = SampledLoop(contact="spring", delay=0, hold="zoh", substeps=1, integrator="rk4",
+                              force_substitution=True)  # fmt: skip
+"""The controller tests' plant: a spring on the commanded tcp, read the next cycle (no servo, no delay)."""
+
+
+def test_former_single_gain_set_needs_a_lag_free_robot():
+    """The former demo set (5 kg, 400 N·s/m) on 1e5 N/m: stable lag-free, unstable behind the thesis-like servo —
+    predicted by the sampled loop and simulated with the 6-DOF controller (which then faults or diverges)."""
+    g = ComplianceGains(damping=(400.0, 400.0, 400.0, 5.0, 5.0, 5.0))
     F_d = torch.tensor([0, 0, 20.0, 0, 0, 0], dtype=torch.float64)
-    f, F_sens = spring_contact(ctrl, 750, stiff, F_d)
-    last = f[-63:]  # last 0.25 s
-    err = np.abs(last - 20.0).max(0)
-    np.testing.assert_array_less(err, FORCE_TOL, err_msg=f"steady-state force error {err} for K_e = {stiff}")
-    assert float(F_sens[:, :2].norm(dim=-1).max()) < 1e-6, "the tool must stay aligned with the spring normal"
+    lagging = LAG_FREE_SPRING.replace(servo=ServoModel.from_spec(0.12, 0.05), delay=1, hold="linear")
+    peaks = {}
+    for name, loop in (("lag-free", LAG_FREE_SPRING), ("thesis-like servo", lagging)):
+        ctrl = ComplianceController(load_kr10("drill"), ComplianceConfig(gains=g, on_bad_input="hold"), n_envs=1)
+        f, _ = contact_run(ctrl, 400, [1e5], F_d, loop)
+        peaks[name] = np.nanmax(np.abs(f))
+        pred = sampled_step_response(contact_params(1e5, 400.0), loop, 1.0, 20.0, 400)
+        if name == "lag-free":
+            np.testing.assert_allclose(f[:, 0], pred, rtol=0, atol=2e-3 * 20, err_msg="6-DOF vs the loop model")
+            assert abs(f[-1, 0] - 20.0) < FORCE_TOL
+        else:
+            assert not np.all(np.abs(pred) < 1e3), "the model must predict instability"
+    assert peaks["thesis-like servo"] > 5 * peaks["lag-free"], peaks
 
 
 @pytest.mark.parametrize("substitution", [True, False])
 def test_force_substitution_example(substitution):
     """§3.2.1: 40 N target, 5 mm localization error, 1000 N/m: 40 N, not 35/45 N (45.5/34.7 N at K_e = 1e5)."""
     K, K_e, F_d, err = 1000.0, 1e5, 40.0, np.array([0.005, -0.005])
-    cfg = ComplianceConfig(gains=contact_gains(), force_substitution=substitution)
+    cfg = ComplianceConfig(gains=contact_gains(K_e, ServoModel.ideal()), force_substitution=substitution)
     ctrl = ComplianceController(load_kr10("drill"), cfg, n_envs=2)
     e = torch.tensor(err)
 
-    def believed(T0, p_s, nrm):  # the target is the believed surface, off by ±5 mm along the normal
+    def believed(T0, p_s, nrm):  # the target is the believed surface (touching), off by ±5 mm along the normal
         X = T0.clone()
         X[:, :3, 3] = p_s + e[:, None] * nrm
         return X
 
-    f, _ = spring_contact(ctrl, 500, K_e, torch.tensor([0, 0, F_d, 0, 0, 0], dtype=torch.float64), believed, 0.002)
+    loop = LAG_FREE_SPRING.replace(force_substitution=substitution)
+    f, _ = contact_run(ctrl, 500, [K_e, K_e], torch.tensor([0, 0, F_d, 0, 0, 0], dtype=torch.float64), loop, believed)
     # Static balance without substitution: K (e − pen) + F_d − K_e pen = 0.
     expected = np.full(2, F_d) if substitution else K_e * (F_d + K * err) / (K_e + K)
     np.testing.assert_allclose(f[-1], expected, rtol=0, atol=0.05, err_msg=f"substitution={substitution}")
@@ -352,7 +377,9 @@ def test_device(device):
     np.testing.assert_allclose(b.cpu().numpy(), a.numpy(), rtol=0, atol=1e-12, err_msg=f"{device} vs cpu")
 
 
-def test_contact_demo_writes_plot_and_metrics(tmp_path):
+def test_contact_demo_regulates_force_behind_lagging_servos(tmp_path):
+    """The demo: 1e3–1e5 N/m behind the thesis-like servos (120 ms, 5 %), gains per world designed on the sampled
+    loop: overshoot <= 5 %, settled in 0.5 s, and the 6-DOF simulation equals the loop model's prediction."""
     m = run_contact_demo("cpu", tmp_path, seconds=2.0)
     png, js = tmp_path / "contact_force.png", tmp_path / "contact_demo.json"
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -360,7 +387,8 @@ def test_contact_demo_writes_plot_and_metrics(tmp_path):
     assert saved["worlds"] == m["worlds"] and len(m["worlds"]) == 3 and m["faults"] == 0
     for w in m["worlds"]:
         assert w["final_force_error"] < FORCE_TOL, w
-        assert w["first_contact_time"] is not None
+        assert w["overshoot"] <= 0.05 + 1e-3 and w["settling_time_2pct"] < 0.5, w
+        assert w["max_abs_difference_to_prediction"] < 2e-3 * 20.0, w
     with pytest.raises(ValueError, match="seconds must be finite and > 0"):
         run_contact_demo("cpu", tmp_path, seconds=0.0)
 

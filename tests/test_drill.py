@@ -12,8 +12,8 @@ from cfw_learn import load_kr10, matrix_to_axis_angle
 from controllers import Q_TOOL_DOWN, ComplianceConfig, ComplianceGains, DrillConfig, DrillController
 
 STROKE = 0.015  # m
-LATERAL_TOL = 1e-6  # m (the issue's bar)
-ROT_TOL = 1e-6  # rad
+LATERAL_TOL = 1e-12  # m: two Newton steps of Eq 3.17 per cycle (one step: ~2e-9, its linearization error)
+ROT_TOL = 1e-12  # rad
 
 
 def line_errors(ctrl, q, T0):
@@ -45,8 +45,28 @@ def test_tool_moves_only_along_its_axis():
     np.testing.assert_array_less(lat_max.numpy(), LATERAL_TOL, err_msg=f"lateral deviation {lat_max.tolist()} m")
     np.testing.assert_array_less(rot_max.numpy(), ROT_TOL, err_msg=f"orientation deviation {rot_max.tolist()} rad")
     np.testing.assert_allclose(axial.numpy(), STROKE, rtol=0, atol=2e-5, err_msg="stroke reached")
-    np.testing.assert_allclose(st.d.numpy(), axial.numpy(), rtol=0, atol=1e-9, err_msg="q_cmd realizes d")
+    np.testing.assert_allclose(st.d.numpy(), axial.numpy(), rtol=0, atol=1e-12, err_msg="q_cmd realizes d")
     assert not bool(st.aborted.any())
+
+
+@pytest.mark.parametrize(("a5_deg", "lateral_max"), [(1.1, 3e-5), (5.0, 1e-6)])
+def test_line_error_next_to_the_wrist_singularity(a5_deg, lateral_max):
+    """Near A5 = 0 the damped least squares (σ_min below dls_threshold) hold the Newton steps off the line: the
+    error is bounded and shrinks away from the singularity; one step (the thesis's Eq 3.17) errs more."""
+    q0 = np.array([[0.2, -1.2, 1.5, 0.3, math.radians(a5_deg), 0.1]])
+    errs = {}
+    for steps in (1, 2):
+        drill = DrillController(load_kr10("drill"), DrillConfig(newton_steps=steps), n_envs=1)
+        st = drill.reset(q0)
+        T0 = st.T_e0.clone()
+        worst = 0.0
+        for k in range(600):
+            q = drill.step(st, STROKE * 0.5 * (1 - math.cos(math.pi * min(k / 500, 1.0))), torch.zeros(6))
+            worst = max(worst, float(line_errors(drill, q, T0)[0][0]))
+        errs[steps] = worst
+        assert not bool(st.compliance.fault.any())
+    assert errs[2] < lateral_max, errs
+    assert errs[2] < errs[1], errs
 
 
 def test_axial_compliance_is_the_impedance():
@@ -107,6 +127,8 @@ def test_measured_joints_close_the_loop():
         q_meas = drill.step(st, 0.0, torch.zeros(6), q_meas=q_meas)  # ideal servo: next q_meas = q_cmd
     lat, axial, rot = line_errors(drill, q_meas, T0)
     assert float(lat[0]) < LATERAL_TOL and float(rot[0]) < ROT_TOL and abs(float(axial[0])) < LATERAL_TOL
+    with pytest.raises(ValueError, match="DrillConfig.newton_steps"):
+        DrillConfig(newton_steps=0).validate()
 
 
 def test_bad_input():

@@ -101,8 +101,17 @@ def _kf_settings(T: float) -> dict[str, ctl.SampledLoop | None]:
     }
 
 
-def _orderings(k: dict[str, float]) -> tuple[bool, bool]:
-    return k["stiffer"] > k["matched"] > k["softer"], k["slower"] > k["matched"] > k["faster"]
+def _ordering(k: dict[str, float], wide: str, narrow: str) -> str:
+    """``holds``/``reversed`` for ``k[wide] > k[matched] > k[narrow]``.
+
+    ``n/a`` when a case is unstable at every gain (``K_f,max = 0``: no range to compare).
+    """
+    trio = (k[wide], k["matched"], k[narrow])
+    if min(trio) <= 0:
+        return (
+            "n/a: " + ", ".join(n for n, v in zip((wide, "matched", narrow), trio, strict=True) if v <= 0) + " unstable"
+        )
+    return "holds" if trio[0] > trio[1] > trio[2] else "reversed"
 
 
 def run(cfg: CONFIG, ctx) -> Result:
@@ -117,10 +126,10 @@ def run(cfg: CONFIG, ctx) -> Result:
         p = ctl.ContactParams.stack(list(cases.values()))
         for label, loop in _kf_settings(T).items():
             k = dict(zip(names, np.asarray(ctl.kf_max(p, loop).K_max).tolist(), strict=True))
-            stiff, slow = _orderings(k)
+            stiff, slow = _ordering(k, "stiffer", "softer"), _ordering(k, "slower", "faster")
             kf[f"{ns} springs / {label}"] = {**k, "stiffer_wider": stiff, "slower_wider": slow}
-            for claim, ok in ((CLAIM_STIFFER, stiff), (CLAIM_SLOWER, slow)):
-                rows.append(Row(f"{ns} springs, {label}: {claim}", "holds" if ok else "reversed", "holds"))
+            for claim, verdict in ((CLAIM_STIFFER, stiff), (CLAIM_SLOWER, slow)):
+                rows.append(Row(f"{ns} springs, {label}: {claim}", verdict, "holds"))
         cont = kf[f"{ns} springs / continuous (thesis)"]["matched"]
         zoh = kf[f"{ns} springs / 3-mass, sampled (ZOH)"]["matched"]
         rows.append(Row(f"{ns} springs, matched: continuous / sampled K_f,max", cont / zoh, None, "×"))
@@ -169,9 +178,12 @@ def run(cfg: CONFIG, ctx) -> Result:
                                      f"3-mass loop sampled at {1e3 * T:g} ms (z-plane)", zoom=150.0).name)  # fmt: skip
     metrics = {"kf_max": kf, "ke_max": ke, "map": {"omega": omegas.tolist(), "cycle": cycles.tolist(),
                "zeta": float(zeta), **{k: v.tolist() for k, v in grid.items()}}}  # fmt: skip
-    notes = ("The thesis's orderings hold in its continuous model; sampled with a held force and no delay they "
-             "reverse for the stiffness; the adjusted loop the KR10 runs restores or reverses them depending on "
-             "the servo. K_e,max of the demo gains falls from ≈ 2b/T lag-free to the servo-limited value.")  # fmt: skip
+    notes = ("The thesis's orderings hold in its continuous model; sampled with a held force and no delay the "
+             "stiffness ordering reverses, one cycle of delay restores it. In the adjusted loop the KR10 runs (the "
+             "impedance computed every cycle, its command interpolated, the servos) with the thesis's light "
+             "impedances, the matched and softer robots are unstable at every gain behind the servos: only the "
+             "stiffer and slower ones keep a stable range. K_e,max of the demo gains falls from ≈ 2b/T lag-free to "
+             "the servo-limited value.")  # fmt: skip
     return Result(metrics, rows, files, notes)
 
 

@@ -483,3 +483,27 @@ def test_auto_backend_and_kernel_input_errors():
             assert torch.equal(getattr(st, name), t), f"{name} changed by a rejected step"
         q = ctrl.step(st, X[0], F[0])  # unbatched inputs broadcast to every world
         assert q.shape == (ctrl.n_envs, 6) and int(st.steps) == 2
+
+
+@pytest.mark.parametrize("mapping", ["fd", "jacobian"])
+def test_steps_on_every_axis_follow_the_operational_space_inertia(mapping):
+    """Each axis steps like ``Λ ẍ + b ẋ + K x = K x_d`` to 1e-4 of the step. With the FD mapping ``Λ`` is the
+    virtual model's ``(J D⁻¹ Jᵀ)⁻¹`` at the start pose (``D`` checked against MuJoCo): the small links add up to
+    0.6 % of the rotational inertia (about tool x, y here), which put rotational steps ~1e-3 off the ``I_r``
+    closed form; with the Jacobian mapping ``Λ = I_r`` exactly."""
+    cfg = ComplianceConfig(mapping=mapping, gains_frame="tool", gains=STEP_GAINS)
+    ctrl = ComplianceController(load_kr10("drill"), cfg)
+    Lam = np.diag([M] * 3 + [I_R] * 3)
+    if mapping == "fd":
+        q = torch.tensor(Q_MID)[None]
+        _, D, _ = ctrl.fd.terms(q, torch.zeros(1, 6), torch.zeros(1, 6))
+        J = ctrl.kinematics.jacobian(q)
+        R = torch.block_diag(*(ctrl.tcp_pose(q)[0, :3, :3],) * 2)
+        Lam = (R.T @ torch.linalg.inv(J @ torch.linalg.inv(D) @ J.mT)[0] @ R).numpy()
+        assert 0.004 < Lam[3, 3] / I_R - 1 < 0.01, "the links' share of the rotational inertia"
+    n = 200
+    t = np.arange(n + 1) * cfg.cycle
+    for axis in range(6):
+        y, _ = run_step(ctrl, Q_MID, axis, 0.01 if axis < 3 else 0.05, "tool", n)
+        ref = closed_form_step(t, STEP_GAINS.stiffness[axis], STEP_GAINS.damping[axis], Lam[axis, axis])
+        np.testing.assert_allclose(y, ref, rtol=0, atol=1e-4, err_msg=f"axis {axis} vs the Λ closed form")

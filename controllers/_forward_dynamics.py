@@ -206,10 +206,74 @@ def _fd_funcs(precision: str) -> SimpleNamespace:
             y[i] = s4 / L[i, i]
         return y
 
+    link_step = _kinematics_funcs(precision).link_step
+
+    @wp.struct
+    class Bodies:
+        link_mass: wp.array(dtype=scalar)  # link_1 … link_6, at their frame origins' offsets link_com
+        link_com: wp.array(dtype=vec3)
+        link_inertia: wp.array(dtype=mat33)
+        ee_com: wp.array(dtype=vec3)  # the end effector's centre of mass in tcp axes (1,)
+
+    @wp.func
+    def accelerations(
+        Z: mat63, P: mat63, M: vec6, C: mat63, Iw: mat69, p_tcp: vec3, qd_in: wp.array2d(dtype=scalar),
+        wrench_in: wp.array2d(dtype=scalar), w: int,
+    ):  # fmt: skip
+        qd = vec6()
+        wr = vec6()
+        for i in range(6):
+            qd[i] = qd_in[w, i]
+            wr[i] = wrench_in[w, i]
+        D, bias, tau = terms(Z, P, M, C, Iw, p_tcp, qd, wr)
+        return chol_solve(D, tau - bias), D, bias
+
+    @wp.func
+    def chain(
+        joint_origin: wp.array(dtype=mat44),
+        joint_axis: wp.array(dtype=vec3),
+        fixed_chain: wp.array(dtype=mat44),
+        b: Bodies,
+        q: vec6,
+    ):
+        # The FK walk with the bodies of the links: (Z, P, C, M, Iw, T_link6, T_tcp), body 5 without the tool.
+        Z = mat63()
+        P = mat63()
+        C = mat63()
+        M = vec6()
+        Iw = mat69()
+        T = wp.identity(n=4, dtype=scalar)
+        T6 = T
+        for j in range(6):
+            T = link_step(T, joint_origin[j], joint_axis[j], q[j])
+            R = rot(T)
+            Z[j] = R * joint_axis[j]
+            P[j] = pos(T)
+            m, c, I = world_body(R, pos(T), b.link_mass[j], b.link_com[j], b.link_inertia[j])  # noqa: E741
+            M[j] = m
+            C[j] = c
+            Iw = put_I(Iw, j, I)
+            T6 = T
+        for kk in range(4):
+            T = T * fixed_chain[kk]
+        return Z, P, C, M, Iw, T6, T
+
+    @wp.func
+    def with_tool(M: vec6, C: mat63, Iw: mat69, T6: mat44, T: mat44, b: Bodies, ee_mass: scalar, ee_inertia: mat33):
+        # Body 5 = link_6 + the end effector welded to it (tcp pose T).
+        me, ce, Ie = world_body(rot(T), pos(T), ee_mass, b.ee_com[0], ee_inertia)
+        m5, c5, I5 = world_body(rot(T6), pos(T6), b.link_mass[5], b.link_com[5], b.link_inertia[5])
+        m5, c5, I5 = merge(m5, c5, I5, me, ce, Ie)
+        M5 = M
+        C5 = C
+        M5[5] = m5
+        C5[5] = c5
+        return M5, C5, put_I(Iw, 5, I5)
+
     return SimpleNamespace(
         scalar=scalar, vec3=vec3, vec6=vec6, mat33=mat33, mat44=mat44, mat63=mat63, mat66=mat66, mat69=mat69,
         rot=rot, pos=pos, merge=merge, world_body=world_body, get_I=get_I, put_I=put_I, terms=terms,
-        chol_solve=chol_solve,
+        chol_solve=chol_solve, chain=chain, with_tool=with_tool, Bodies=Bodies, accelerations=accelerations,
     )  # fmt: skip
 
 
@@ -221,17 +285,14 @@ def _fd_kernel(precision: str, with_terms: bool):
     scalar, vec3, vec6, mat33, mat44, mat63, mat66, mat69 = (
         f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat63, f.mat66, f.mat69,
     )  # fmt: skip
-    rot, pos, merge, world_body, put_I, terms, chol_solve = (
-        f.rot, f.pos, f.merge, f.world_body, f.put_I, f.terms, f.chol_solve,
+    rot, pos, world_body, put_I, with_tool, accelerations, Bodies = (
+        f.rot, f.pos, f.world_body, f.put_I, f.with_tool, f.accelerations, f.Bodies,
     )  # fmt: skip
 
     def forward_dynamics(
         # Model:
         joint_axis: wp.array(dtype=vec3),
-        link_mass: wp.array(dtype=scalar),
-        link_com: wp.array(dtype=vec3),
-        link_inertia: wp.array(dtype=mat33),
-        ee_com: wp.array(dtype=vec3),
+        bodies: Bodies,
         # Data in:
         frames_in: wp.array2d(dtype=mat44),
         qd_in: wp.array2d(dtype=scalar),
@@ -255,22 +316,13 @@ def _fd_kernel(precision: str, with_terms: bool):
             R = rot(T)
             Z[j] = R * joint_axis[j]
             P[j] = pos(T)
-            m, c, I = world_body(R, pos(T), link_mass[j], link_com[j], link_inertia[j])  # noqa: E741
-            if j == 5:  # the end effector is welded to link_6
-                e = w * ee_per_world
-                Te = frames_in[w, _TCP]
-                me, ce, Ie = world_body(rot(Te), pos(Te), ee_mass_in[e], ee_com[0], ee_inertia_in[e])
-                m, c, I = merge(m, c, I, me, ce, Ie)  # noqa: E741
+            m, c, I = world_body(R, pos(T), bodies.link_mass[j], bodies.link_com[j], bodies.link_inertia[j])  # noqa: E741
             M[j] = m
             C[j] = c
             Iw = put_I(Iw, j, I)
-        qd = vec6()
-        wr = vec6()
-        for i in range(6):
-            qd[i] = qd_in[w, i]
-            wr[i] = wrench_in[w, i]
-        D, bias, tau = terms(Z, P, M, C, Iw, pos(frames_in[w, _TCP]), qd, wr)
-        qdd = chol_solve(D, tau - bias)
+        e = w * ee_per_world
+        M, C, Iw = with_tool(M, C, Iw, frames_in[w, 6], frames_in[w, _TCP], bodies, ee_mass_in[e], ee_inertia_in[e])
+        qdd, D, bias = accelerations(Z, P, M, C, Iw, pos(frames_in[w, _TCP]), qd_in, wrench_in, w)
         for i in range(6):
             qdd_out[w, i] = qdd[i]
             if wp.static(with_terms):
@@ -290,22 +342,15 @@ def _fk_fd_kernel(precision: str):
     """``q̈ = f_FD(q, q̇, F)`` with the FK fused in (no link frames in memory): the public path's kernel."""
     wp = warp_module()
     f = _fd_funcs(precision)
-    k = _kinematics_funcs(precision)
-    scalar, vec3, vec6, mat33, mat44, mat63, mat69 = f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat63, f.mat69
-    rot, pos, merge, world_body, put_I, terms, chol_solve = (
-        f.rot, f.pos, f.merge, f.world_body, f.put_I, f.terms, f.chol_solve,
-    )  # fmt: skip
-    link_step = k.link_step
+    scalar, vec3, vec6, mat33, mat44 = f.scalar, f.vec3, f.vec6, f.mat33, f.mat44
+    pos, chain, with_tool, accelerations, Bodies = f.pos, f.chain, f.with_tool, f.accelerations, f.Bodies
 
     def fk_forward_dynamics(
         # Model:
         joint_origin: wp.array(dtype=mat44),
         joint_axis: wp.array(dtype=vec3),
         fixed_chain: wp.array(dtype=mat44),
-        link_mass: wp.array(dtype=scalar),
-        link_com: wp.array(dtype=vec3),
-        link_inertia: wp.array(dtype=mat33),
-        ee_com: wp.array(dtype=vec3),
+        bodies: Bodies,
         # Data in:
         q_in: wp.array2d(dtype=scalar),
         qd_in: wp.array2d(dtype=scalar),
@@ -317,40 +362,13 @@ def _fk_fd_kernel(precision: str):
         qdd_out: wp.array2d(dtype=scalar),
     ):
         w = wp.tid()
-        Z = mat63()
-        P = mat63()
-        C = mat63()
-        M = vec6()
-        Iw = mat69()
-        T = wp.identity(n=4, dtype=scalar)
-        T6 = T
-        for j in range(6):
-            T = link_step(T, joint_origin[j], joint_axis[j], q_in[w, j])
-            R = rot(T)
-            Z[j] = R * joint_axis[j]
-            P[j] = pos(T)
-            m, c, I = world_body(R, pos(T), link_mass[j], link_com[j], link_inertia[j])  # noqa: E741
-            M[j] = m
-            C[j] = c
-            Iw = put_I(Iw, j, I)
-            T6 = T
-        for kk in range(4):
-            T = T * fixed_chain[kk]
-        e = w * ee_per_world
-        me, ce, Ie = world_body(rot(T), pos(T), ee_mass_in[e], ee_com[0], ee_inertia_in[e])
-        R6 = rot(T6)
-        m5, c5, I5 = world_body(R6, pos(T6), link_mass[5], link_com[5], link_inertia[5])
-        m5, c5, I5 = merge(m5, c5, I5, me, ce, Ie)
-        M[5] = m5
-        C[5] = c5
-        Iw = put_I(Iw, 5, I5)
-        qd = vec6()
-        wr = vec6()
+        q = vec6()
         for i in range(6):
-            qd[i] = qd_in[w, i]
-            wr[i] = wrench_in[w, i]
-        D, bias, tau = terms(Z, P, M, C, Iw, pos(T), qd, wr)
-        qdd = chol_solve(D, tau - bias)
+            q[i] = q_in[w, i]
+        Z, P, C, M, Iw, T6, T = chain(joint_origin, joint_axis, fixed_chain, bodies, q)
+        e = w * ee_per_world
+        M, C, Iw = with_tool(M, C, Iw, T6, T, bodies, ee_mass_in[e], ee_inertia_in[e])
+        qdd, _D, _bias = accelerations(Z, P, M, C, Iw, pos(T), qd_in, wrench_in, w)
         for i in range(6):
             qdd_out[w, i] = qdd[i]
 
@@ -477,6 +495,9 @@ class ForwardDynamics:
         self.ee_mass = float(ti.mass)
         self.ee_inertia = T_tcp_ft[:3, :3] @ ti.I @ T_tcp_ft[:3, :3].T
         self._ee_com = wp.array(com_tcp[None].astype(np_dt), dtype=t["vec3"], device=dev)
+        self.bodies = _fd_funcs(self._precision).Bodies()  # the model's inertials, one kernel argument
+        self.bodies.link_mass, self.bodies.link_com = self._link_mass, self._link_com
+        self.bodies.link_inertia, self.bodies.ee_com = self._link_inertia, self._ee_com
         self._ee_default = (
             torch.tensor([self.ee_mass], dtype=compute_dtype, device=self.device.torch),
             torch.as_tensor(self.ee_inertia[None], dtype=compute_dtype, device=self.device.torch).contiguous(),
@@ -560,8 +581,8 @@ class ForwardDynamics:
             wp.launch(
                 _fk_fd_kernel(self._precision),
                 dim=B,
-                inputs=[origin, axis, fixed, self._link_mass, self._link_com, self._link_inertia, self._ee_com,
-                        _arr(qt), _arr(qd_t), _arr(w_t), _arr(m), _arr(I, t["mat33"]), per_world],
+                inputs=[origin, axis, fixed, self.bodies, _arr(qt), _arr(qd_t), _arr(w_t), _arr(m), _arr(I, t["mat33"]),
+                        per_world],
                 outputs=[_arr(qdd)],
                 device=self.device.warp,
             )  # fmt: skip
@@ -648,10 +669,7 @@ class ForwardDynamics:
             dim=B,
             inputs=[
                 self._axis,
-                self._link_mass,
-                self._link_com,
-                self._link_inertia,
-                self._ee_com,
+                self.bodies,
                 _arr(frames, t["mat44"]),
                 _arr(qd),
                 _arr(wrench),

@@ -30,18 +30,11 @@ BAD_X_D, BAD_F_SENS, BAD_F_D, NONFINITE = 1, 2, 4, 8
 @cache
 def _step_kernel(precision: str):
     wp = warp_module()
-    from cfw_learn import Kinematics
-
-    k = Kinematics.warp_funcs(precision)
     f = _fd_funcs(precision)
     d = _dls_funcs(precision)
-    scalar, vec3, vec6, mat33, mat44, mat63, mat66, mat69 = (
-        f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat63, f.mat66, f.mat69,
-    )  # fmt: skip
-    rot, pos, merge, world_body, put_I, terms, chol_solve = (
-        f.rot, f.pos, f.merge, f.world_body, f.put_I, f.terms, f.chol_solve,
-    )  # fmt: skip
-    link_step, dls_inverse = k.link_step, d.dls_inverse
+    scalar, vec3, vec6, mat33, mat44, mat66 = f.scalar, f.vec3, f.vec6, f.mat33, f.mat44, f.mat66
+    rot, pos, terms, chol_solve, chain, with_tool = f.rot, f.pos, f.terms, f.chol_solve, f.chain, f.with_tool
+    dls_inverse = d.dls_inverse
     zero, one, half = scalar(0.0), scalar(1.0), scalar(0.5)
 
     @wp.func
@@ -136,10 +129,7 @@ def _step_kernel(precision: str):
         joint_origin: wp.array(dtype=mat44)
         joint_axis: wp.array(dtype=vec3)
         fixed_chain: wp.array(dtype=mat44)
-        link_mass: wp.array(dtype=scalar)
-        link_com: wp.array(dtype=vec3)
-        link_inertia: wp.array(dtype=mat33)
-        ee_com: wp.array(dtype=vec3)
+        bodies: f.Bodies
         q_lo: wp.array(dtype=vec6)
         q_hi: wp.array(dtype=vec6)
         qd_max: wp.array(dtype=vec6)
@@ -291,26 +281,7 @@ def _step_kernel(precision: str):
                     xs = x + (a * dt) * kq
                     us = u + (a * dt) * ku
                 # FK, link bodies and Jacobian at xs
-                Z = mat63()
-                P = mat63()
-                C = mat63()
-                M = vec6()
-                Iw = mat69()
-                T = wp.identity(n=4, dtype=scalar)
-                T6 = T
-                for j in range(6):
-                    T = link_step(T, md.joint_origin[j], md.joint_axis[j], xs[j])
-                    Rj = rot(T)
-                    Z[j] = Rj * md.joint_axis[j]
-                    P[j] = pos(T)
-                    if fd_map != 0:
-                        mj, cj, Ij = world_body(Rj, pos(T), md.link_mass[j], md.link_com[j], md.link_inertia[j])
-                        M[j] = mj
-                        C[j] = cj
-                        Iw = put_I(Iw, j, Ij)
-                    T6 = T
-                for kk in range(4):
-                    T = T * md.fixed_chain[kk]
+                Z, P, C, M, Iw, T6, T = chain(md.joint_origin, md.joint_axis, md.fixed_chain, md.bodies, xs)
                 p_tcp = pos(T)
                 J = mat66()
                 for j in range(6):  # the columns of jacobian_column: [z_j × (p_tcp − p_j); z_j]
@@ -373,12 +344,7 @@ def _step_kernel(precision: str):
                 qdot_s = us
                 Jp = mat66()
                 if fd_map != 0:
-                    me, ce, Ie = world_body(R, p_tcp, mw, md.ee_com[0], g.inertia[w])
-                    m5, c5, I5 = world_body(rot(T6), pos(T6), md.link_mass[5], md.link_com[5], md.link_inertia[5])
-                    m5, c5, I5 = merge(m5, c5, I5, me, ce, Ie)
-                    M[5] = m5
-                    C[5] = c5
-                    Iw = put_I(Iw, 5, I5)
+                    M, C, Iw = with_tool(M, C, Iw, T6, T, md.bodies, mw, g.inertia[w])
                     Dm, bias, tau = terms(Z, P, M, C, Iw, p_tcp, us, Fb)
                     udot = chol_solve(Dm, tau - bias)
                 else:
@@ -484,15 +450,13 @@ class FusedStep:
         np_dt = np.float32 if c.dtype == torch.float32 else np.float64
         origin, axis, fixed = c.kinematics.warp_arrays
         if cfg.mapping == "fd":
-            fd = c.mapping.fd
-            links = (fd._link_mass, fd._link_com, fd._link_inertia, fd._ee_com)
-        else:
-            links = (
-                wp.zeros(6, dtype=f.scalar, device=dev),
-                wp.zeros(6, dtype=f.vec3, device=dev),
-                wp.zeros(6, dtype=f.mat33, device=dev),
-                wp.zeros(1, dtype=f.vec3, device=dev),
-            )
+            bodies = c.mapping.fd.bodies
+        else:  # the jacobian mapping reads no bodies
+            bodies = f.Bodies()
+            bodies.link_mass = wp.zeros(6, dtype=f.scalar, device=dev)
+            bodies.link_com = wp.zeros(6, dtype=f.vec3, device=dev)
+            bodies.link_inertia = wp.zeros(6, dtype=f.mat33, device=dev)
+            bodies.ee_com = wp.zeros(1, dtype=f.vec3, device=dev)
         lim = [
             wp.array(x.cpu().numpy().astype(np_dt)[None], dtype=f.vec6, device=dev) for x in (c.q_lo, c.q_hi, c.qd_max)
         ]
@@ -502,8 +466,7 @@ class FusedStep:
         self.models = []
         for mode in (1, 0):  # the step, and the check-only pass of raise mode with several worlds
             md = t.Model()
-            (md.joint_origin, md.joint_axis, md.fixed_chain, md.link_mass, md.link_com, md.link_inertia,
-             md.ee_com) = (origin, axis, fixed, *links)  # fmt: skip
+            md.joint_origin, md.joint_axis, md.fixed_chain, md.bodies = origin, axis, fixed, bodies
             md.q_lo, md.q_hi, md.qd_max = lim
             md.opts = wp.array(np.array([mode, *opts[1:]], np.int32), dtype=wp.int32, device=dev)
             md.nums = wp.array(nums, dtype=f.scalar, device=dev)

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -45,11 +46,14 @@ def test_demo_json_writes_outputs(tmp_path):
     # compliance step: force control against 1e3/1e4/1e5 N/m springs, 20 N target (bars: issue 3 tests)
     assert [w["env_stiffness"] for w in m["compliance"]["worlds"]] == [1e3, 1e4, 1e5]
     assert m["compliance"]["worlds"][1]["final_force_error"] < 0.5 and m["compliance"]["faults"] == 0
-    # knife step: simulated dataset → short training → evaluation on held-out states (loss must drop)
-    first, last = m["knife"]["train_loss_first_last"]
-    assert last < first and m["knife"]["test"]["n"] > 0
+    # knife step: the shipped estimator (or, without one, a tiny one trained on the spot) on fresh renders
+    k = m["knife"]
+    assert (
+        k["test"]["n"] == k["frames"] == 96
+        and np.isfinite([k["test"][c] for c in ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")]).all()
+    )
     for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf", "contact_force.png",
-                 "knife_pred_vs_true.png", "knife_dataset/meta.json", "knife_train/last.pt"):  # fmt: skip
+                 "knife_pred_vs_true.png", "knife_frames.png", "knife_demo.json"):  # fmt: skip
         assert (out / name).is_file(), name
     assert yaml.safe_load((out / "config.yaml").read_text())["batch"] == 256
     from cfw_learn import viz

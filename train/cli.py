@@ -50,6 +50,7 @@ def build_parser(target: str | None = None) -> argparse.ArgumentParser:
     for name, (_, text) in sorted(declared().items()):
         parts = name.split()
         target_sub = sub if len(parts) == 1 else groups[parts[0]]
+        text = text.replace("%", "%%")  # argparse formats help strings with %
         p = target_sub.add_parser(parts[-1], help=text, description=text)
         if name == target:
             cmd = load(name)

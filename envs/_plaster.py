@@ -663,7 +663,8 @@ def _band_last_exit(err: torch.Tensor, band: float) -> torch.Tensor:
 def episode_metrics(log: dict[str, torch.Tensor], cfg: PlasterConfig, step_s: torch.Tensor, band: float = 1.0) -> dict:
     """Per-world metrics ``(B,)`` of a logged run (100 Hz rows from ``t = 0``).
 
-    * ``overshoot_pct`` — the start response (before the step): ``max(α − α_ref) / initial error``;
+    * ``overshoot_pct`` — the start response (before the step): ``max(α − α_ref) / initial error`` (NaN without
+      a start error);
     * ``settling_s`` — last exit from ``α_ref ± band`` before the step;
     * ``rms_err_deg`` — RMS of ``α − α_ref`` on the flat segments: from 2 s to 0.2 s before the step, and from 2 s
       after it to the end;
@@ -683,8 +684,8 @@ def episode_metrics(log: dict[str, torch.Tensor], cfg: PlasterConfig, step_s: to
     flat = ((t >= 2.0) & before) | (t >= step_s[None] + 2.0)
     around = (t >= step_s[None] - 0.2) & (t <= step_s[None] + 2.0)
     after = (t >= step_s[None]) & (t <= step_s[None] + 4.0)
-    e0 = max(cfg.initial_error_deg, 1e-9)
-    over = torch.where(before, e, torch.full_like(e, -1e9)).amax(0).clamp_min(0.0) / e0 * 100.0
+    over = torch.where(before, e, torch.full_like(e, -1e9)).amax(0).clamp_min(0.0) / max(cfg.initial_error_deg, 1e-9)
+    over = over * 100.0 if cfg.initial_error_deg > 0 else torch.full_like(over, math.nan)  # no start error: none
     settle = _band_last_exit(torch.where(before, e, torch.zeros_like(e)), band).double() * dt
     nf = flat.sum(0).clamp_min(1)
     rms = torch.sqrt((torch.where(flat, e, 0.0) ** 2).sum(0) / nf)

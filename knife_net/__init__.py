@@ -19,5 +19,6 @@ from ._runtime import *  # noqa: F403
 from ._sim import *  # noqa: F403
 from ._simgen import *  # noqa: F403
 from ._stream import *  # noqa: F403
+from ._stream_profiles import *  # noqa: F403
 from ._streamdata import *  # noqa: F403
 from ._train import *  # noqa: F403

@@ -27,7 +27,8 @@ from cfw_learn import Config, atomic_write_json, atomic_write_text, check, resol
 from ._dataset import load_dataset, read_meta
 from ._model import ModelConfig, compact_checkpoint, load_checkpoint
 from ._preprocess import PreprocessParams
-from ._stream import OOD_FAMILIES, STREAM_PROFILES, KnifeStream
+from ._stream import KnifeStream
+from ._stream_profiles import OOD_FAMILIES, STREAM_PROFILES
 from ._streamdata import shared_states, write_stream_dataset
 from ._train import TrainConfig, metrics_from_predictions, plot_pred_vs_true, predict, train
 

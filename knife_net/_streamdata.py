@@ -24,7 +24,8 @@ from cfw_learn import axis_angle_to_matrix, check, resolve_device
 from ._dataset import DatasetWriter, assign_splits
 from ._preprocess import PreprocessParams
 from ._sim import CameraParams, KnifeParams, recommended_roi
-from ._stream import KnifeStream, StreamProfile, stream_profile
+from ._stream import KnifeStream
+from ._stream_profiles import StreamProfile, stream_profile
 
 log = logging.getLogger(__name__)
 

@@ -240,6 +240,7 @@ class PlasterBatch:
         self.F_sens, self.F_d = z(B, 6), z(B, 6)
         self.shape_true, self.shape_est = z(B, 3), z(B, 3)
         self._theta_mount, self._T_tcp, self._wrench = z(B), z(B, 4, 4), z(B, 6)  # plant outputs (in place)
+        self._s_tip = z(B)  # path coordinate of the tip at the last tick (where the surface height is read)
         self._cyc = {"T_tcp": z(4, B, 4, 4), "theta": z(4, B), "shape": z(4, B, 3), "alpha": z(4, B),
                      "normal_n": z(4, B), "wrench": z(4, B, 6),
                      "in_contact": torch.zeros(4, B, dtype=torch.bool, device=dev),
@@ -393,13 +394,13 @@ class PlasterBatch:
         L = self.L_mm * 1e-3
         Lt = torch.full_like(theta, self.L_mm)
         EI = torch.full_like(theta, self.EI)
-        s_tip = s_O + L * torch.cos(theta)
-        step_s = self.step_s.repeat(n // self.B)
-        c = None
-        for _ in range(2):  # the height under the deflected tip (the step)
-            c = self.contact.solve(theta, self.surface_height(s_tip, step_s) - n_O, Lt, EI)
-            dxh, dzh = c.shape[:, 0] * 1e-3 / L, c.shape[:, 1] * 1e-3 / L
-            s_tip = s_O + L * ((1 - dxh) * torch.cos(theta) + dzh * torch.sin(theta))
+        k = n // self.B
+        step_s = self.step_s.repeat(k)
+        # the surface height under the tip where it was at the last tick (it moves < 0.05 mm in a cycle)
+        c = self.contact.solve(theta, self.surface_height(self._s_tip.repeat(k), step_s) - n_O, Lt, EI)
+        dxh, dzh = c.shape[:, 0] * 1e-3 / L, c.shape[:, 1] * 1e-3 / L
+        s_tip = s_O + L * ((1 - dxh) * torch.cos(theta) + dzh * torch.sin(theta))
+        self._s_tip.copy_(s_tip[-self.B :])
         F = c.force_m[:, 0:1] * xM + c.force_m[:, 1:2] * zM  # on the tip, base axes
         r = L * ((1 - dxh[:, None]) * xM + dzh[:, None] * zM)
         wrench = torch.cat([F, torch.linalg.cross(r, F)], -1)
@@ -408,6 +409,8 @@ class PlasterBatch:
 
     def _plant_start(self) -> None:
         """The contact of the start configuration, as tick 3 of a cycle before the first."""
+        self._s_tip.fill_(self._s_tip0)
+        self._contact(self.servo[:, :, 0])  # the deflected tip's position, then its contact
         c = self._contact(self.servo[:, :, 0])
         for k, v in c.items():
             self._cyc[k][3].copy_(v)

@@ -135,6 +135,7 @@ class ContactTable:
         self.alpha = torch.linspace(0.0, alpha_max, n_alpha, dtype=torch.float64)
         dx, dz, phi = _table(self.mu, float(alpha_max), tuple(float(v) for v in theta_deg), n_theta, n_alpha)
         self.dx, self.dz, self.phi = (t.to(self.device) for t in (dx, dz, phi))
+        self._shape_tab = torch.stack([self.dx, self.dz, self.phi], -1)  # (nθ, nα, 3): one gather per solve
         self.theta, self.alpha = self.theta.to(self.device), self.alpha.to(self.device)
         th = self.theta[:, None]
         # height of the tip over the mount along n, in units of L: rises with α (the blade bends away)
@@ -177,12 +178,10 @@ class ContactTable:
         j0 = ja.floor().long()
         fa = ja - j0
 
-        def bil(tab: torch.Tensor) -> torch.Tensor:
-            a = tab[i0, j0] * (1 - fa) + tab[i0, j0 + 1] * fa
-            b = tab[i0 + 1, j0] * (1 - fa) + tab[i0 + 1, j0 + 1] * fa
-            return a * (1 - w) + b * w
-
-        dxh, dzh, ph = bil(self.dx), bil(self.dz), bil(self.phi)
+        tab, fa1, w1 = self._shape_tab, fa[:, None], w[:, None]
+        a = tab[i0, j0] * (1 - fa1) + tab[i0, j0 + 1] * fa1
+        b = tab[i0 + 1, j0] * (1 - fa1) + tab[i0 + 1, j0 + 1] * fa1
+        dxh, dzh, ph = (a * (1 - w1) + b * w1).unbind(-1)
         F = alpha * ei_nm2.to(torch.float64) / L**2  # |force|
         beta = th - math.atan(self.mu)
         force_m = torch.stack([-F * torch.sin(beta), F * torch.cos(beta)], -1)

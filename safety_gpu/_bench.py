@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+import warp as wp
 
 from cfw_learn import Config, check, resolve_device, warp_module
 
@@ -32,7 +33,6 @@ from ._monitor import N_RESULT, MonitorConfig, SafetyMonitor
 from ._sensors import Box, BoxSet, DepthCamera, render_depth
 from ._table52 import Experiment, Table52Config
 
-wp = warp_module()
 log = logging.getLogger(__name__)
 
 
@@ -310,6 +310,7 @@ def run_bench(cfg: BenchConfig, device="cpu") -> dict:
     """Run the benchmark cases; returns a JSON-able dict with p50/p99/max per implementation and case."""
     cfg.validate()
     dev = resolve_device(device)
+    warp_module()
     import os
 
     out: dict = {"cpu": _cpu_name(), "cpu_threads": os.cpu_count(), "device": str(dev), "config": cfg.to_dict()}

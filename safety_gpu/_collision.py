@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import warp_module
 
@@ -24,7 +25,6 @@ from ._geometry import WorldCapsules, point_segment_dist2, segment_box_dist2
 from ._grid import Occupancy
 from ._swept import I_KCUR, I_KEND, NO_INDEX, TrajectorySweep
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 H_DYN, H_STATIC, H_COUNT = range(3)
@@ -221,6 +221,7 @@ class CollisionBuffers:
     """Device outputs of one collision check: hits ``(4,)`` int32, min distance ``(1,)``, hit bitmap."""
 
     def __init__(self, n_words: int, device: str):
+        warp_module()  # Warp is initialized (quietly) at first use, never at import
         self.hits = wp.zeros(N_HITS, dtype=wp.int32, device=device)
         self.min_dist = wp.zeros(1, dtype=float, device=device)
         self.hit_bits = wp.zeros(n_words, dtype=wp.uint32, device=device)

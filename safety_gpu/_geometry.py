@@ -13,10 +13,10 @@ All device geometry is ``float32`` in the robot base frame (= world frame of the
 """
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
@@ -241,6 +241,7 @@ def capsule_box_distance(
         ValueError: Wrong shapes, non-finite values or negative sizes.
     """
     dev = resolve_device(device)
+    warp_module()  # Warp is initialized (quietly) at first use, never at import
     a, b = _as_f32(cap_a, "cap_a", (3,)), _as_f32(cap_b, "cap_b", (3,))
     r = np.atleast_1d(np.asarray(cap_r, dtype=np.float64)).astype(np.float32)
     if a.shape != b.shape or r.shape != (a.shape[0],):

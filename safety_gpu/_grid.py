@@ -21,13 +21,13 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
 from ._camera import Intrinsics, check_pose
 from ._geometry import WorldCapsules, point_segment_dist2
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
@@ -141,6 +141,7 @@ class Occupancy:
         self.grid = grid
         self.n_sensors = n_sensors
         self.device = resolve_device(device)
+        warp_module()  # Warp is initialized (quietly) at first use, never at import
         d = self.device.warp
         self.bits = wp.zeros((n_sensors, grid.n_words), dtype=wp.uint32, device=d)
         self.extent = wp.zeros((n_sensors, grid.n_voxels), dtype=wp.uint32, device=d)

@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
-
-from cfw_learn import warp_module
+import warp as wp
 
 from ._camera import Intrinsics
 from ._collision import H_COUNT, H_DYN, H_STATIC, CollisionBuffers, SSMZones, check_collision
@@ -37,7 +36,6 @@ from ._swept import (
     launch_window,
 )
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 

@@ -25,13 +25,13 @@ from functools import cache
 
 import numpy as np
 import torch
+import warp as wp
 
 from cfw_learn import FRAMES, LINKS, Device, Kinematics, RobotModel, resolve_device, warp_module
 
 from ._geometry import RASTER_EPS, WorldCapsules, cube_hits_capsule
 from ._grid import VoxelGrid
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,7 @@ class RobotVolume:
             raise ValueError(f"model must be a RobotModel, got {type(model).__name__}")
         self.model = model
         self.device = resolve_device(device)
+        warp_module()  # Warp is initialized (quietly) at first use, never at import
         names, frames, p0, p1, rad = [], [], [], [], []
         for link in LINKS:
             c = model.capsules[link]

@@ -13,13 +13,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
 from ._camera import Intrinsics, check_pose
 from ._geometry import WorldCapsules, ray_box, ray_capsule
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 
@@ -106,6 +106,7 @@ class BoxSet:
         if not all(isinstance(b, Box) for b in boxes):
             raise ValueError("boxes must be a list of Box")
         d = resolve_device(device).warp
+        warp_module()  # Warp is initialized (quietly) at first use, never at import
         n = max(len(boxes), 1)
         c = np.zeros((n, 3), np.float32)
         R = np.tile(np.eye(3, dtype=np.float32), (n, 1, 1))

@@ -18,13 +18,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
-from cfw_learn import FRAMES, warp_module
+from cfw_learn import FRAMES
 
 from ._grid import VoxelGrid, decode_bits
 from ._robot_volume import InstanceLayout, RobotVolume, raster_launch, sweep_instances
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 

@@ -21,8 +21,28 @@ wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoi
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 
-RASTER_EPS = 1.0e-5
-"""Metres added to every capsule radius before a voxel test, so float32 rounding can only add voxels."""
+RASTER_EPS = 5.0e-5
+"""Metres added to every capsule radius before a voxel test, so float32 rounding can only add voxels.
+
+It is the budget of :func:`float32_error_bound`: grids and sensor poses whose rounding could exceed it are
+rejected (:class:`~safety_gpu.VoxelGrid`, the voxelizers)."""
+
+U32 = 2.0**-24
+"""Unit roundoff of float32."""
+
+
+def float32_error_bound(extent_m: float, translation_m: float = 0.0) -> float:
+    """Worst-case float32 rounding (m) of a sensed point's position relative to its voxel's sub-voxel box.
+
+    Standard error analysis of the device arithmetic, with ``u = 2⁻²⁴``, ``M`` = the largest absolute corner
+    coordinate of the grid and ``t`` = the sensor pose's translation (points that land in the grid have
+    ``|p| ≤ √3 M + t``): the transform ``x = R p + t`` (three products, three sums) errs by at most
+    ``4u(|p|₁ + t) ≤ 4u(3M + 2.74 t)``; the voxel coordinate ``(x − o)/s`` by ``2u·2M``; the kernel's box
+    ``o + (i + e/8)·s`` by ``4uM``. Sum: ``u(20 M + 11 t)``. A 2 km grid origin gives 2.4 mm (measured:
+    0.21 mm); the KR10 cell (``M`` = 2 m) with a camera 3 m away, 4.4 µm.
+    """
+    return U32 * (20.0 * float(extent_m) + 11.0 * float(translation_m))
+
 
 _BIG = 1.0e30
 

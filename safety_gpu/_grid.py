@@ -26,7 +26,7 @@ import warp as wp
 from cfw_learn import Device, resolve_device, warp_module
 
 from ._camera import Intrinsics, check_pose
-from ._geometry import WorldCapsules, point_segment_dist2
+from ._geometry import RASTER_EPS, WorldCapsules, float32_error_bound, point_segment_dist2
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
@@ -44,6 +44,8 @@ C_VOXELIZED, C_NONFINITE, C_OUT_OF_GRID, C_SELF, C_NO_RETURN, C_OUT_OF_RANGE = r
 N_SLOTS = 64
 """Counter slots per counter (thread ``i`` adds to slot ``i % N_SLOTS``); the host sums them."""
 MAX_VOXELS = 1 << 30
+MAX_GRID_EXTENT_M = 0.5 * RASTER_EPS / (20.0 * 2.0**-24)
+"""The farthest a grid corner may lie from the base frame (m): :func:`float32_error_bound` ≤ RASTER_EPS/2."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,10 @@ class VoxelGrid:
         origin: Minimum corner ``(x, y, z)`` (m).
         voxel_size: Edge of a cubic voxel (m, > 0).
         dims: ``(nx, ny, nz)`` voxels per axis (each ≥ 1, product ≤ 2³⁰).
+
+    The kernels compute in float32 in the base frame, so the grid must lie close enough to the base that
+    rounding stays within half the :data:`~safety_gpu.RASTER_EPS` margin (:func:`float32_error_bound`):
+    every corner within :data:`MAX_GRID_EXTENT_M` (≈ 21 m) of the base frame; a grid beyond raises.
     """
 
     origin: tuple[float, float, float] = (-1.6, -1.6, -0.2)
@@ -61,7 +67,10 @@ class VoxelGrid:
     dims: tuple[int, int, int] = (160, 160, 110)
 
     def __post_init__(self) -> None:
-        o = np.asarray(self.origin, dtype=np.float64)
+        try:
+            o = np.asarray(self.origin, dtype=np.float64)
+        except Exception:  # noqa: BLE001 - any unconvertible value is a bad origin
+            o = np.full(1, np.nan)
         if o.shape != (3,) or not np.isfinite(o).all():
             raise ValueError(f"grid.origin = {self.origin!r}: expected 3 finite coordinates (m)")
         s = self.voxel_size
@@ -76,6 +85,14 @@ class VoxelGrid:
             raise ValueError(f"grid.dims = {self.dims!r}: expected 3 integers >= 1")
         if math.prod(int(n) for n in d) > MAX_VOXELS:
             raise ValueError(f"grid.dims = {self.dims!r}: at most {MAX_VOXELS} voxels")
+        upper = o + np.asarray(d, dtype=np.float64) * float(s)
+        extent = float(max(np.abs(o).max(), np.abs(upper).max()))
+        if float32_error_bound(extent) > 0.5 * RASTER_EPS:
+            raise ValueError(
+                f"grid corners reach {extent:.4g} m from the base frame: float32 rounding (up to "
+                f"{float32_error_bound(extent):.2g} m) would exceed half the {RASTER_EPS:g} m sub-voxel margin; "
+                f"keep every corner within {MAX_GRID_EXTENT_M:.1f} m of the base"
+            )
         object.__setattr__(self, "origin", tuple(float(x) for x in o))
         object.__setattr__(self, "voxel_size", float(s))
         object.__setattr__(self, "dims", tuple(int(n) for n in d))
@@ -84,6 +101,11 @@ class VoxelGrid:
     def n_voxels(self) -> int:
         """``nx·ny·nz``."""
         return math.prod(self.dims)
+
+    @property
+    def extent_m(self) -> float:
+        """The largest absolute corner coordinate ``M`` (m) (see :func:`float32_error_bound`)."""
+        return float(max(max(abs(x) for x in self.origin), max(abs(x) for x in self.upper)))
 
     @property
     def n_words(self) -> int:
@@ -358,8 +380,15 @@ def _self_args(self_capsules: WorldCapsules | None, self_row: int, margin: float
     return [c.a, c.b, c.r, c.lo, c.hi, int(self_row), c.n_caps, float(margin)]
 
 
-def _pose32(T, name: str) -> wp.mat44:
-    return wp.mat44(*check_pose(T, name).astype(np.float32).ravel())
+def _pose32(T, name: str, grid: VoxelGrid) -> wp.mat44:
+    T = check_pose(T, name)
+    t = float(np.linalg.norm(T[:3, 3]))
+    if float32_error_bound(grid.extent_m, t) > 0.9 * RASTER_EPS:
+        raise ValueError(
+            f"{name} translation |t| = {t:.4g} m: float32 rounding of its points (up to "
+            f"{float32_error_bound(grid.extent_m, t):.2g} m) would exceed the {RASTER_EPS:g} m sub-voxel margin"
+        )
+    return wp.mat44(*T.astype(np.float32).ravel())
 
 
 def voxelize_points(
@@ -391,7 +420,7 @@ def voxelize_points(
     """
     dev = occ.device.warp
     s = occ.check_sensor(sensor)
-    T = _pose32(np.eye(4) if T_world_sensor is None else T_world_sensor, "T_world_sensor")
+    T = _pose32(np.eye(4) if T_world_sensor is None else T_world_sensor, "T_world_sensor", occ.grid)
     if isinstance(points, wp.array):
         if points.dtype != wp.vec3 or points.ndim != 1 or str(points.device) != dev:
             raise ValueError(f"points as wp.array must be vec3, 1-D, on {dev}; got {points.dtype}, {points.device}")
@@ -541,7 +570,7 @@ def voxelize_depth(
     dev = occ.device.warp
     s = occ.check_sensor(sensor)
     img = depth_array(depth, intrinsics, dev)
-    T = _pose32(T_world_cam, "T_world_cam")
+    T = _pose32(T_world_cam, "T_world_cam", occ.grid)
     for name, v in (("depth_scale", depth_scale), ("min_range", min_range), ("max_range", max_range)):
         if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")

@@ -205,3 +205,68 @@ def test_bad_depth_grid_intrinsics_raise():
         VoxelGrid((0, 0, 0), 0.1, (2, 0, 2))
     with pytest.raises(ValueError, match="intrinsics.fx"):
         Intrinsics(8, 6, 0.0, 5.0, 4.0, 3.0)
+
+
+def _box_excess(grid: VoxelGrid, occ: Occupancy, x64: np.ndarray) -> float:
+    """Largest distance (m, float64) from a true point to the nearest occupied sub-voxel box.
+
+    The collision narrow phase tests these boxes with capsules inflated by RASTER_EPS, so every true point must
+    lie within RASTER_EPS of some box (the kernel may put a point that sits on a voxel face into its neighbour).
+    """
+    from safety_gpu import subvoxel_box
+
+    o, s, dims = np.asarray(grid.origin), grid.voxel_size, np.array(grid.dims)
+    ijk = np.floor((x64 - o) / s).astype(np.int64)
+    occupied = occ.occupied(0)
+    words = occ.extent.numpy()[0]
+    best = np.full(len(x64), np.inf)
+    for shift in np.ndindex(3, 3, 3):
+        w3 = ijk + np.array(shift) - 1
+        ok = np.all((w3 >= 0) & (w3 < dims), axis=1)
+        w = w3[:, 0] + dims[0] * (w3[:, 1] + dims[1] * w3[:, 2])
+        ok &= np.isin(w, occupied)
+        lo, hi = subvoxel_box(grid, w[ok], words[w[ok]])
+        e = np.maximum(np.maximum(lo - x64[ok], x64[ok] - hi), 0.0).max(axis=1)
+        best[ok] = np.minimum(best[ok], e)
+    return float(best.max())
+
+
+def _far_trial(rng, corner: float) -> float:
+    g = VoxelGrid(origin=(corner - 0.8, -0.4, -0.2), voxel_size=0.02, dims=(40, 40, 30))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T = np.eye(4)
+    T[:3, :3] = q * np.sign(np.linalg.det(q))
+    T[:3, 3] = (corner - 0.4, 0.0, 0.1)
+    x_world = rng.uniform(np.array(g.origin) + 1e-3, np.array(g.upper) - 1e-3, (20000, 3))
+    p32 = ((x_world - T[:3, 3]) @ T[:3, :3]).astype(np.float32)  # sensor-frame points as a sensor sends them
+    x64 = p32.astype(np.float64) @ T[:3, :3].T + T[:3, 3]  # their true world positions
+    occ = Occupancy(g, 1, "cpu")
+    voxelize_points(occ, p32, T)
+    return _box_excess(g, occ, x64)
+
+
+def test_far_grid_rejected_and_float32_within_margin_at_the_limit(monkeypatch):
+    """A grid is accepted only where float32 rounding keeps every point inside its sub-voxel box + RASTER_EPS.
+
+    Reference: the true (float64) world position of each float32 sensor point under the float64 pose, against
+    the float64 box of the voxel the kernel put it in.
+    """
+    from safety_gpu import RASTER_EPS
+
+    with pytest.raises(ValueError, match="float32 rounding"):
+        VoxelGrid(origin=(2000.0, 0.0, 0.0), voxel_size=0.02, dims=(50, 50, 50))  # the issue's 2 km origin
+    with pytest.raises(ValueError, match="float32 rounding"):
+        VoxelGrid(origin=(-1.0, -1.0, 0.0), voxel_size=0.02, dims=(2000, 100, 100))  # extent 39 m
+    rng = np.random.default_rng(7)
+    worst = max(_far_trial(rng, corner) for corner in (2.0, 10.0, 19.5))  # grids up to just inside the limit
+    assert worst <= RASTER_EPS, f"a point lies {worst:.3g} m outside its sub-voxel box (margin {RASTER_EPS:g} m)"
+    # The check has teeth: with the limit lifted, a 2 km grid puts points farther than the margin from every box.
+    import safety_gpu._grid as _grid
+
+    monkeypatch.setattr(_grid, "RASTER_EPS", 1.0)
+    assert _far_trial(rng, 2000.0) > RASTER_EPS
+    monkeypatch.undo()
+    far = np.eye(4)
+    far[:3, 3] = (500.0, 0.0, 0.0)  # a sensor pose off by 500 m: its own rounding breaks the margin
+    with pytest.raises(ValueError, match="translation"):
+        voxelize_points(Occupancy(GRID, 1, "cpu"), np.zeros((3, 3), np.float32), far)

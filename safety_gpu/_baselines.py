@@ -1,10 +1,12 @@
 """Reference implementations of one safety cycle in NumPy and in torch (benchmark baselines).
 
 The same semantics as the Warp pipeline, written with whole-array operations: back-projection, self-removal,
-floor voxelization with sub-voxel extents (min/max eighth per axis), the path location, Eq 5.2 window,
-run-list broad phase and exact narrow phase, and the separation bound. One generic implementation is
-written against a tiny array adapter (:class:`_NP` / :class:`_Torch`), so both baselines compute the same
-thing; only the array library differs. Used by ``cfw safety bench`` (never in the safety path).
+floor voxelization with sub-voxel extents (min/max eighth per axis), the path location, Eq 5.2 window (or the
+braking envelope and the ``S_d`` margin of every capsule at every envelope sample, ``protect="robot"``),
+run-list broad phase and exact narrow phase, and the separation bound. A baseline keeps no history, so it runs
+the steady state of a repeated cycle: the acceleration measured from the previous check is 0. One generic
+implementation is written against a tiny array adapter (:class:`_NP` / :class:`_Torch`), so both baselines
+compute the same thing; only the array library differs. Used by ``cfw safety bench`` (never in the safety path).
 """
 
 from __future__ import annotations
@@ -188,6 +190,10 @@ class BaselineCycle:
         self.q_path = sweep.q_path.astype(np.float32)
         self.s = sweep.s.astype(np.float32)
         self.lever = sweep.volume.lever_arms.astype(np.float32)
+        sa, sb, sr = sweep.sample_capsules.numpy()  # (N, K, 3), (N, K, 3), (N, K)
+        self.sample_a, self.sample_b, self.sample_r = (xp.asarray(x, xp.f32) for x in (sa, sb, sr))
+        L = sweep.seg_travel.astype(np.float32)
+        self.half_travel = 0.5 * np.maximum(np.r_[0.0, L], np.r_[L, 0.0]).astype(np.float32)  # per sample
         self.kin = sweep.volume.kin32
         self.volume = sweep.volume
         self.hint = 0
@@ -284,8 +290,11 @@ class BaselineCycle:
         s_cur = self.s[k0] + lam[k0] * (self.s[k0 + 1] - self.s[k0])
         v = float(np.linalg.norm(jac[:3] @ qd))
         sep = self.cfg.separation
-        S_v = v * (sep.reaction_time_s + sep.stopping_time_s) + sep.separation_m + sep.human_term_m
-        ahead = np.flatnonzero((np.arange(sw.n_samples) > k0) & (self.s - s_cur >= S_v))
+        t_sum = sep.reaction_time_s + sep.stopping_time_s
+        S_v = v * t_sum + sep.separation_m + sep.human_term_m
+        robot = sep.protect == "robot"
+        ahead = (self.s - s_cur > np.float32(v * t_sum)) if robot else (self.s - s_cur >= S_v)
+        ahead = np.flatnonzero((np.arange(sw.n_samples) > k0) & ahead)
         k_end = int(ahead[0]) if ahead.size else sw.n_samples - 1
         k1 = k_end - 1
         if dev[k0] <= sw.path_tolerance:
@@ -340,6 +349,9 @@ class BaselineCycle:
             k_hit = k_hit if k_hit is not None and k_hit < _INF else None
         else:
             k_hit = None
+        if robot and uv.shape[0]:
+            k_m = self._margin(uv, lo, hi, k0, k_end, sep.separation_m + sep.human_term_m, caps)
+            k_hit = k_m if k_hit is None or (k_m is not None and k_m < k_hit) else k_hit
         mind = math.inf
         if self.cfg.ssm_enabled and uv.shape[0]:
             a, b, rr = (xp.asarray(x) for x in caps)
@@ -353,6 +365,43 @@ class BaselineCycle:
                 d = dk if d is None else _min(d, dk)
             mind = max(float(d.min()) - g.half_diagonal, 0.0)
         return BaselineResult(k_hit is not None, k_hit, int(uv.shape[0]), (k0, k_end), mind)
+
+    def _margin(self, uv, lo, hi, k0: int, kb: int, margin: float, caps) -> int | None:
+        """First envelope sample ``k0..kb`` at which a capsule comes within ``margin`` of a voxel's point box.
+
+        The capsule radius grows by half the adjacent segments' lever-arm travel, the path pad and RASTER_EPS.
+        Voxels farther from every current capsule than the margin plus the envelope's travel are skipped.
+        """
+        xp, g, sw = self.xp, self.grid, self.sweep
+        nx, ny = g.dims[0], g.dims[1]
+        ijk = _stack(xp, [uv % nx, (uv // nx) % ny, uv // (nx * ny)])
+        ijk = ijk.to(torch.float32) if xp.name == "torch" else ijk.astype(np.float32)
+        cell = xp.asarray(np.array(g.origin, np.float32)) + ijk * np.float32(g.voxel_size)
+        s8 = np.float32(g.voxel_size / 8.0)
+        blo, bhi = cell + lo * s8, cell + hi * s8
+        bc, bh = 0.5 * (blo + bhi), 0.5 * (bhi - blo)
+        travel = sw.sigma[kb] - sw.sigma[k0] + sw.seg_travel[min(k0, sw.n_segments - 1)] + 2 * sw.path_tolerance
+        a, b, r = (xp.asarray(x) for x in caps)
+        hl = (bh * bh).sum(-1) ** 0.5
+        near = None
+        for c in range(a.shape[0]):
+            ok = _seg_dist2(bc, a[c], b[c]) ** 0.5 - hl - r[c] <= np.float32(margin + travel + RASTER_EPS)
+            near = ok if near is None else near | ok
+        idx_v = xp.arange(bc.shape[0])[near]
+        if not idx_v.shape[0]:
+            return None
+        ks = np.arange(k0, kb + 1)
+        A, B = self.sample_a[ks], self.sample_b[ks]  # (S, K, 3)
+        R = self.sample_r[ks] + xp.asarray(self.half_travel[ks])[:, None]
+        R = R + np.float32(sw.path_tolerance + RASTER_EPS + margin)
+        hit = np.zeros(len(ks), bool)
+        for i0 in range(0, idx_v.shape[0], 64):
+            sel = idx_v[i0 : i0 + 64]
+            c_, h_ = bc[sel][:, None, None], bh[sel][:, None, None]
+            d2 = _segment_box_dist2(xp, A[None] - c_, B[None] - c_, h_)
+            hit |= xp.numpy((d2 <= R[None] ** 2).any(-1).any(0))
+        first = np.flatnonzero(hit)
+        return int(ks[first[0]]) if first.size else None
 
 
 def _stack(xp, parts):

@@ -194,6 +194,8 @@ class GraphCycle:
         self.frames = wp.zeros((1, 11), dtype=wp.mat44, device=d)
         self.jac = wp.zeros((6, 6), dtype=float, device=d)
         self.q_host = wp.zeros(6, dtype=float, device="cpu", pinned=True)
+        self.aux_host = wp.array(mon.aux_inputs(1e-3, None), dtype=float, device="cpu", pinned=True)
+        self.aux_host.numpy()[0] = 1e-3  # a check every millisecond: the previous one is 1 ms old
         self.qd_host = wp.zeros(6, dtype=float, device="cpu", pinned=True)
         self.res_host = wp.zeros(N_RESULT, dtype=float, device="cpu", pinned=True)
         vol = mon.volume
@@ -219,6 +221,7 @@ class GraphCycle:
 
         mon, sc, caps = self.mon, self.scene, self.caps
         wp.copy(mon.q_dev, self.q_host)
+        wp.copy(mon.aux, self.aux_host)
         wp.copy(mon.qd_dev, self.qd_host)
         for h, dv in zip(self.host, self.dev, strict=True):
             wp.copy(dv, h)

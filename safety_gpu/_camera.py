@@ -60,6 +60,19 @@ class Intrinsics:
         return (float(self.fx), float(self.fy), float(self.cx), float(self.cy))
 
 
+def finite_scalar(x, name: str, what: str = "a finite number") -> float:
+    """A finite real scalar (Python or NumPy int/float, never bool) as ``float``; anything else → ValueError."""
+    if isinstance(x, bool | np.bool_) or not isinstance(x, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} = {x!r:.60}: expected {what}")
+    try:
+        v = float(x)
+    except (OverflowError, ValueError):
+        raise ValueError(f"{name} = {x!r:.60}: expected {what}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} = {x!r:.60}: expected {what}")
+    return v
+
+
 def check_pose(T, name: str = "T_world_sensor", tol: float = 1e-4) -> np.ndarray:
     """Validate a rigid transform ``(4, 4)``: finite, orthonormal rotation with det +1, last row ``[0 0 0 1]``.
 
@@ -71,8 +84,8 @@ def check_pose(T, name: str = "T_world_sensor", tol: float = 1e-4) -> np.ndarray
     """
     try:
         T = np.asarray(T.detach().cpu().numpy() if hasattr(T, "detach") else T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric (4, 4) rigid transform, got {T!r:.60}") from None
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not a transform
+        raise ValueError(f"{name} must be a numeric (4, 4) rigid transform, got {type(T).__name__}") from None
     if T.shape != (4, 4):
         raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
     if not np.isfinite(T).all():

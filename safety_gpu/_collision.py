@@ -9,8 +9,16 @@ One thread per occupancy word (the OR of all sensors' bitmaps). For each occupie
   against the box bounding the voxel's points (the sub-voxel extent, 1/8 voxel resolution) instead of the
   whole cube; the first segment that hits is the collision (``atomic_min``). Every point of the voxel lies
   in that box and the box lies in the cube, so the answer is still conservative, just tighter;
+* **margin** (``protect="robot"``) — the window is the braking envelope ``[k_cur, k_b)``, and a voxel whose
+  point box lies within the spatial margin ``S_d`` (+ the human term) of any capsule at any envelope sample
+  ``k`` (radius + path pad + ``max(L_{k−1}, L_k)/2``, which covers every configuration between samples) is a
+  hit too. Capsules too far from the voxel at the current ``q`` (beyond margin + the envelope's lever-arm
+  travel) are skipped;
 * **separation** — a lower bound of the voxel's distance to the robot's capsules at the current ``q``
   (centre distance − radius − half diagonal), minimum by ``atomic_min``.
+
+A hit is keyed ``sample·16 + capsule`` (``atomic_min``: the first sample, then the lowest capsule index), so
+the result names the link that met the obstacle.
 """
 
 import math
@@ -21,9 +29,9 @@ import warp as wp
 
 from cfw_learn import warp_module
 
-from ._geometry import WorldCapsules, point_segment_dist2, segment_box_dist2
+from ._geometry import RASTER_EPS, WorldCapsules, point_segment_dist2, segment_box_dist2
 from ._grid import Occupancy
-from ._swept import I_KCUR, I_KEND, NO_INDEX, TrajectorySweep
+from ._swept import F_DEV, F_MARGIN, F_SIGCUR, I_KCUR, I_KEND, KEY_CAPS, NO_INDEX, TrajectorySweep
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
@@ -108,11 +116,43 @@ def _first_exact(
     inst_b: wp.array(dtype=wp.vec3),
     inst_r: wp.array(dtype=float),
     seg_begin: wp.array(dtype=wp.int32),
+    n_caps: int,
 ) -> int:
     for k in range(k_from, k_to + 1):
-        for i in range(seg_begin[k], seg_begin[k + 1]):
+        i0 = seg_begin[k]
+        for i in range(i0, seg_begin[k + 1]):
             if _box_hits_capsule(c, h, inst_a[i], inst_b[i], inst_r[i]):
-                return k
+                return k * KEY_CAPS + (i - i0) % n_caps
+    return NO_INDEX
+
+
+@wp.func
+def _first_margin(
+    k0: int,
+    k_to: int,
+    n_samples: int,
+    c: wp.vec3,
+    h: wp.vec3,
+    cap: int,
+    n_caps: int,
+    sample_a: wp.array(dtype=wp.vec3),
+    sample_b: wp.array(dtype=wp.vec3),
+    sample_r: wp.array(dtype=float),
+    seg_travel: wp.array(dtype=float),
+    extra: float,
+) -> int:
+    # The first envelope sample at which capsule ``cap`` (+ half the adjacent segments' travel) is within the
+    # margin of the box; every configuration between samples k and k+1 is within L_k/2 of one of them.
+    for k in range(k0, k_to + 1):
+        l_prev = wp.float32(0.0)
+        l_next = wp.float32(0.0)
+        if k > 0:
+            l_prev = seg_travel[k - 1]
+        if k < n_samples - 1:
+            l_next = seg_travel[k]
+        i = k * n_caps + cap
+        if _box_hits_capsule(c, h, sample_a[i], sample_b[i], sample_r[i] + 0.5 * wp.max(l_prev, l_next) + extra):
+            return k * KEY_CAPS + cap
     return NO_INDEX
 
 
@@ -129,11 +169,19 @@ def _collision_kernel(
     inst_b: wp.array(dtype=wp.vec3),
     inst_r: wp.array(dtype=float),
     seg_begin: wp.array(dtype=wp.int32),
+    sample_a: wp.array(dtype=wp.vec3),
+    sample_b: wp.array(dtype=wp.vec3),
+    sample_r: wp.array(dtype=float),
+    seg_travel: wp.array(dtype=float),
+    sigma: wp.array(dtype=float),
     narrow: int,
+    robot: int,
+    pad: float,
     # Data in:
     bits_in: wp.array2d(dtype=wp.uint32),
     extent_in: wp.array2d(dtype=wp.uint32),
     istate_in: wp.array(dtype=wp.int32),
+    fstate_in: wp.array(dtype=float),
     cap_a_in: wp.array(dtype=wp.vec3),
     cap_b_in: wp.array(dtype=wp.vec3),
     cap_r_in: wp.array(dtype=float),
@@ -154,11 +202,18 @@ def _collision_kernel(
     if word == wp.uint32(0):
         return
     k0 = istate_in[I_KCUR]
-    k1 = wp.min(istate_in[I_KEND], n_samples - 1) - 1
+    kb = wp.min(istate_in[I_KEND], n_samples - 1)
+    k1 = kb - 1
     half = 0.5 * voxel
     hdiag = half * 1.7320508
     lo = cap_lo_in[0] - wp.vec3(ssm_reach + hdiag)
     hi = cap_hi_in[0] + wp.vec3(ssm_reach + hdiag)
+    # Margin test (robot): how far any capsule can get from its current place within the envelope (lever arms).
+    margin = fstate_in[F_MARGIN]
+    sig = fstate_in[F_SIGCUR]
+    travel = wp.max(sigma[kb] - sig, sig - sigma[k0]) + fstate_in[F_DEV] + pad
+    extra = pad + RASTER_EPS + margin
+    reach = margin + travel + pad + RASTER_EPS
     n_vox = dims[0] * dims[1] * dims[2]
     for bit in range(32):
         if (word >> wp.uint32(bit)) & wp.uint32(1) != wp.uint32(0):
@@ -170,8 +225,8 @@ def _collision_kernel(
                 iy = (v // dims[0]) % dims[1]
                 iz = v // (dims[0] * dims[1])
                 cell = origin + wp.vec3(float(ix), float(iy), float(iz)) * voxel
-                bc = wp.vec3(0.0)
-                bh = wp.vec3(0.0)
+                bc = cell + wp.vec3(half)
+                bh = wp.vec3(half)
                 if narrow != 0:
                     m = wp.uint32(0)
                     for s in range(bits_in.shape[0]):
@@ -190,14 +245,29 @@ def _collision_kernel(
                     if run[1] >= k0:
                         cand = wp.max(run[0], k0)
                         best_static = wp.min(best_static, cand)
-                        if cand <= k1 and cand < best_dyn:
+                        if cand <= k1 and cand * KEY_CAPS < best_dyn:
                             if narrow != 0:
-                                e = _first_exact(cand, wp.min(wp.min(run[1], k1), best_dyn - 1), bc, bh, inst_a,
-                                                 inst_b, inst_r, seg_begin)  # fmt: skip
+                                k_to = wp.min(wp.min(run[1], k1), best_dyn // KEY_CAPS)
+                                e = _first_exact(cand, k_to, bc, bh, inst_a, inst_b, inst_r, seg_begin, n_caps)
                                 best_dyn = wp.min(best_dyn, e)
                             else:
-                                best_dyn = cand
+                                best_dyn = wp.min(best_dyn, cand * KEY_CAPS + (KEY_CAPS - 1))
                     r = run[2]
+                if robot != 0:
+                    blo2 = bc - bh
+                    bhi2 = bc + bh
+                    near = blo2[0] <= cap_hi_in[0][0] + reach and bhi2[0] >= cap_lo_in[0][0] - reach
+                    near = near and blo2[1] <= cap_hi_in[0][1] + reach and bhi2[1] >= cap_lo_in[0][1] - reach
+                    near = near and blo2[2] <= cap_hi_in[0][2] + reach and bhi2[2] >= cap_lo_in[0][2] - reach
+                    if near:
+                        hl = wp.length(bh)
+                        for ci in range(n_caps):
+                            d_now = wp.sqrt(point_segment_dist2(bc, cap_a_in[ci], cap_b_in[ci])) - hl - cap_r_in[ci]
+                            if d_now <= reach:
+                                k_to = wp.min(kb, best_dyn // KEY_CAPS)
+                                e = _first_margin(k0, k_to, n_samples, bc, bh, ci, n_caps, sample_a, sample_b,
+                                                  sample_r, seg_travel, extra)  # fmt: skip
+                                best_dyn = wp.min(best_dyn, e)
                 if best_static < NO_INDEX:
                     wp.atomic_min(hits_out, H_STATIC, best_static)
                 if best_dyn < NO_INDEX:
@@ -240,41 +310,51 @@ def check_collision(
     sweep: TrajectorySweep,
     occ: Occupancy,
     istate: wp.array,
+    fstate: wp.array,
     capsules: WorldCapsules,
     out: CollisionBuffers,
     ssm_reach: float = 0.0,
     record_hits: bool = False,
     narrow: bool = True,
+    robot: bool = True,
+    pad: float | None = None,
 ) -> None:
     """Launch the collision + separation check (no host synchronization; results stay in ``out``).
 
     Args:
-        sweep: The trajectory sweep (run lists).
+        sweep: The trajectory sweep (run lists, sample capsules).
         occ: World occupancy (all sensors are OR-ed).
         istate: The window state of :mod:`._swept` (``k_cur``, ``k_end`` set by the window kernels).
+        fstate: The float state (spatial margin, deviation, ``σ_cur``).
         capsules: Capsules at the current ``q`` (row 0 is used).
         out: Result buffers (reset here).
         ssm_reach: Outermost SSM zone radius (m); 0 skips the separation distance.
         record_hits: Also mark the colliding voxels in ``out.hit_bits``.
         narrow: Refine candidates with the exact capsule test against the voxels' sub-voxel boxes.
+        robot: ``protect="robot"``: the window is the braking envelope and the margin test runs.
+        pad: How far the robot may be from its path (m; default the sweep's ``path_tolerance``).
 
     Raises:
-        ValueError: Mismatched grids/devices or a bad ``ssm_reach``.
+        ValueError: Mismatched grids/devices or a bad ``ssm_reach``/``pad``.
     """
     if occ.grid != sweep.grid:
         raise ValueError("occupancy and sweep must use the same VoxelGrid")
     if not (isinstance(ssm_reach, int | float) and math.isfinite(ssm_reach) and 0 <= ssm_reach <= 10):
         raise ValueError(f"ssm_reach = {ssm_reach!r}: expected a distance in [0, 10] m")
+    pad = sweep.path_tolerance if pad is None else pad
+    if not (isinstance(pad, int | float) and math.isfinite(pad) and 0 <= pad <= 1):
+        raise ValueError(f"pad = {pad!r}: expected a path deviation in [0, 1] m")
     d = sweep.device.warp
     out.reset(record_hits)
     origin, voxel, dims = sweep.grid.wp_params()
+    sc = sweep.sample_capsules
     wp.launch(
         _collision_kernel,
         dim=sweep.grid.n_words,
         inputs=[sweep.head, sweep.runs, sweep.n_samples, origin, voxel, dims, sweep.inst_a, sweep.inst_b, sweep.inst_r,
-                sweep.seg_begin_dev, int(narrow), occ.bits, occ.extent, istate, capsules.a,
-                capsules.b, capsules.r, capsules.lo, capsules.hi, capsules.n_caps, float(ssm_reach),
-                int(record_hits)],
+                sweep.seg_begin_dev, sc.a, sc.b, sc.r, sweep.seg_travel_dev, sweep.sigma_dev, int(narrow), int(robot),
+                float(pad), occ.bits, occ.extent, istate, fstate, capsules.a, capsules.b, capsules.r, capsules.lo,
+                capsules.hi, capsules.n_caps, float(ssm_reach), int(record_hits)],
         outputs=[out.hits, out.min_dist, out.hit_bits],
         device=d,
     )  # fmt: skip

@@ -25,7 +25,7 @@ import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
-from ._camera import Intrinsics, check_pose
+from ._camera import Intrinsics, check_pose, finite_scalar
 from ._geometry import RASTER_EPS, WorldCapsules, float32_error_bound, point_segment_dist2
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
@@ -374,7 +374,8 @@ def _self_args(self_capsules: WorldCapsules | None, self_row: int, margin: float
         raise ValueError(f"self_capsules must be WorldCapsules (RobotVolume.world_capsules), got {type(self_capsules)}")
     if isinstance(self_row, bool) or not isinstance(self_row, int) or not 0 <= self_row < self_capsules.rows:
         raise ValueError(f"self_row = {self_row!r}: expected an integer in [0, {self_capsules.rows - 1}]")
-    if not (isinstance(margin, int | float) and math.isfinite(margin) and 0.0 <= margin <= 0.5):
+    margin = finite_scalar(margin, "margin", "a self-removal margin in [0, 0.5] m")
+    if not 0.0 <= margin <= 0.5:
         raise ValueError(f"margin = {margin!r}: expected a self-removal margin in [0, 0.5] m")
     c = self_capsules
     return [c.a, c.b, c.r, c.lo, c.hi, int(self_row), c.n_caps, float(margin)]
@@ -400,8 +401,8 @@ def voxelize_points(
     self_capsules: WorldCapsules | None = None,
     self_row: int = 0,
     margin: float = 0.0,
-) -> None:
-    """Add a point cloud ``(N, 3)`` (sensor frame) to one sensor row of ``occ``.
+) -> int:
+    """Add a point cloud ``(N, 3)`` (sensor frame) to one sensor row of ``occ``; returns ``N``.
 
     NaN/inf points are rejected and counted, points outside the grid counted, the rest set their voxel's
     bit. Call :meth:`Occupancy.clear` first to replace (not accumulate) a sensor's previous frame.
@@ -428,13 +429,13 @@ def voxelize_points(
     else:
         try:
             p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points)
-        except (TypeError, ValueError):
-            raise ValueError(f"points must be a numeric (N, 3) array, got {points!r:.60}") from None
+        except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not points
+            raise ValueError(f"points must be a numeric (N, 3) array, got {type(points).__name__}") from None
         if p.dtype.kind not in "fiu" or p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"points must be a numeric (N, 3) array, got dtype {p.dtype}, shape {p.shape}")
         pts = wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev)
     if pts.shape[0] == 0:
-        return
+        return 0
     extra = _self_args(self_capsules, self_row, margin, dev)
     origin, voxel, dims = occ.grid.wp_params()
     wp.launch(
@@ -444,6 +445,7 @@ def voxelize_points(
         outputs=[occ.bits, occ.extent, occ.counters],
         device=dev,
     )
+    return int(pts.shape[0])
 
 
 # -- depth images ---------------------------------------------------------------------------------------
@@ -520,8 +522,8 @@ def depth_array(depth, intrinsics: Intrinsics, device: str) -> wp.array:
         return depth
     try:
         d = np.asarray(depth.detach().cpu().numpy() if hasattr(depth, "detach") else depth)
-    except (TypeError, ValueError):
-        raise ValueError(f"depth must be a numeric (H, W) image, got {depth!r:.60}") from None
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not an image
+        raise ValueError(f"depth must be a numeric (H, W) image, got {type(depth).__name__}") from None
     if d.shape != shape:
         raise ValueError(f"depth must have shape (height, width) = {shape} from the intrinsics, got {d.shape}")
     if d.dtype == np.uint16:
@@ -544,8 +546,8 @@ def voxelize_depth(
     self_capsules: WorldCapsules | None = None,
     self_row: int = 0,
     margin: float = 0.0,
-) -> None:
-    """Back-project a depth image in the kernel and add it to one sensor row of ``occ``.
+) -> int:
+    """Back-project a depth image in the kernel and add it to one sensor row of ``occ``; returns ``H·W``.
 
     Per pixel: ``z = depth·depth_scale``; NaN/inf/negative → rejected, ``0`` → no return,
     outside ``[min_range, max_range]`` → out of range; otherwise ``p_cam`` (see :mod:`._camera`),
@@ -571,9 +573,12 @@ def voxelize_depth(
     s = occ.check_sensor(sensor)
     img = depth_array(depth, intrinsics, dev)
     T = _pose32(T_world_cam, "T_world_cam", occ.grid)
-    for name, v in (("depth_scale", depth_scale), ("min_range", min_range), ("max_range", max_range)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")
+    depth_scale, min_range, max_range = (
+        finite_scalar(v, name, "a finite number >= 0")
+        for name, v in (("depth_scale", depth_scale), ("min_range", min_range), ("max_range", max_range))
+    )
+    if min(depth_scale, min_range, max_range) < 0:
+        raise ValueError(f"depth_scale, min_range, max_range must be >= 0, got {depth_scale}, {min_range}, {max_range}")
     if depth_scale <= 0 or max_range <= min_range:
         raise ValueError(
             f"need depth_scale > 0 and max_range > min_range, got {depth_scale}, [{min_range}, {max_range}]"
@@ -588,3 +593,4 @@ def voxelize_depth(
         outputs=[occ.bits, occ.extent, occ.counters],
         device=dev,
     )  # fmt: skip
+    return int(img.shape[0] * img.shape[1])

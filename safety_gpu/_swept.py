@@ -3,14 +3,25 @@
 **Build (once per trajectory).** Every segment ``k`` (samples ``q_k → q_{k+1}``) is swept gap-free
 (:mod:`._robot_volume`) and, segment after segment, each touched voxel records the *runs* of consecutive
 segments that touch it (a linked list per voxel: ``head[v] → (start, end, next)``). A voxel passed twice
-(e.g. on the way out and back) has two runs, so releasing and re-reserving space is exact.
+(e.g. on the way out and back) has two runs, so releasing and re-reserving space is exact. The capsules at
+every sample, the lever-arm travel bound ``L_k`` of every segment and its running sum ``σ`` are kept too.
 
 **Each cycle.** The current ``q`` is located on the path (nearest segment, joint space, never behind the
-previous position), ``v_R = |J_v(q) q̇|`` (tcp) or the fastest capsule point, ``S_v`` from Eq 5.2, and the
-window of segments ahead ``[k_cur, k_end)`` where ``k_end`` is the first sample whose path length from
-the current position reaches ``S_v`` (``metric="path"``; ``"euclidean"`` is the thesis' straight-line
-distance ``d(p, p_i)``). Only that window is reserved (dynamic); the static baseline reserves every
-segment from ``k_cur`` to the end (released as visited).
+previous position), ``v_R = |J_v(q) q̇|`` (tcp) or the fastest capsule point, the speed it can reach before
+the stop acts ``v_reach = v_R + max(a, 0)·T_R`` (``a`` measured from the previous check, or a bound), and
+``S_v = v_reach (T_R + T_B) + S_d`` (Eq 5.2, + the human term for ``"iso"``). Then one of two windows:
+
+* ``protect="robot"`` (default): the *braking envelope* — the segments the robot can still enter before it
+  stands, ``[k_cur, k_b)`` with ``k_b`` the first sample more than ``v_reach (T_R + T_B)`` of path ahead —
+  is reserved, and ``S_d`` (+ the human term) is a *spatial* margin around every capsule at every envelope
+  sample: a sensed point that close to any link's place before it stops is a collision. Every link, the
+  tool included, keeps ``S_d`` (see docs/SAFETY.md).
+* ``protect="tcp"``: Algorithm 1 as the thesis states it — ``k_end`` is the first sample whose tcp path
+  length from the current position reaches ``S_v`` (``metric="path"``; ``"euclidean"`` is the thesis'
+  straight-line ``d(p, p_i)``). Only the tcp is guaranteed ``S_d``: a link that travels less than the tcp
+  (the elbow on a base rotation) stops closer.
+
+The static baseline reserves every segment from ``k_cur`` to the end (released as visited).
 """
 
 import logging
@@ -31,6 +42,7 @@ log = logging.getLogger(__name__)
 FORMULAS = ("thesis", "iso")
 SPEED_SOURCES = ("ee", "fastest")
 METRICS = ("path", "euclidean")
+PROTECT = ("robot", "tcp")
 NO_INDEX = 2**31 - 1
 _TCP = FRAMES.index("tcp")
 
@@ -39,20 +51,32 @@ _TCP = FRAMES.index("tcp")
 class SeparationParams:
     """Parameters of the reserved length ``S_v`` (thesis Eq 5.2, and the ISO/TS 15066 variant).
 
-    ``thesis``: ``S_v = v_R (T_R + T_B) + S_d``.
-    ``iso``: ``S_v = v_R (T_R + T_B) + v_H (T_R + T_S + T_sense) + S_d`` — adds the distance a human
-    walking at ``v_H`` covers while the system senses, reacts and the robot stops (ISO/TS 15066 S_h).
+    ``thesis``: ``S_v = v_reach (T_R + T_B) + S_d``.
+    ``iso``: ``S_v = v_reach (T_R + T_B) + v_H (T_R + T_S + T_sense) + S_d`` — adds the distance a human
+    walking at ``v_H`` covers while the system senses, reacts and the robot stops (ISO/TS 15066 ``S_h``);
+    ``v_H`` is the larger of the person's measured speed (when the caller passes one) and ``human_speed_mps``.
+
+    ``v_reach = v_R + max(a, 0)·T_R`` is the speed the robot can reach before the stop acts: during ``T_R`` it
+    still follows its trajectory. ``a`` is the tcp acceleration measured between this check and the previous
+    one; without a previous check (after a reset) it is ``accel_bound_mps2``. The trajectory's top speed
+    ``max_speed_mps`` (if known) caps ``v_reach`` (never below the current ``v_R``).
 
     Attributes:
         separation_m: ``S_d``, minimum separation (m).
-        reaction_time_s: ``T_R``, from the robot state the check used to the start of braking (s).
-        stopping_time_s: ``T_B``: the robot covers ``v_R·T_B`` while braking (``T_stop/2`` for a linear ramp).
+        reaction_time_s: ``T_R``, from the robot state the check used to the start of braking (s): the worst
+            detection quantization (one check interval), the computation and the robot's reaction.
+        stopping_time_s: ``T_B``: the robot covers ``v·T_B`` while braking (``T_stop/2`` for a linear ramp).
         formula: ``"thesis"`` or ``"iso"``.
-        human_speed_mps: ``v_H`` (ISO/TS 15066 default 1.6 m/s).
+        human_speed_mps: ``v_H`` when no measured speed is given (ISO 13855 walking speed 1.6 m/s).
         stop_duration_s: ``T_S``, duration of the stop for the human term; ``None`` = ``2·T_B`` (ramp).
         sensing_time_s: ``T_sense``, worst age of the sensor data (latency + frame period) (s).
-        speed_source: ``"ee"`` (tcp, thesis) or ``"fastest"`` (fastest capsule point, safer).
-        metric: ``"path"`` (path length along the tcp path) or ``"euclidean"`` (thesis ``d(p, p_i)``).
+        speed_source: ``"ee"`` (tcp, thesis) or ``"fastest"`` (fastest capsule point).
+        metric: ``"path"`` (path length along the tcp path) or ``"euclidean"`` (thesis ``d(p, p_i)``); only
+            for ``protect="tcp"``.
+        protect: ``"robot"`` (braking envelope + ``S_d`` around every capsule, default) or ``"tcp"``
+            (Algorithm 1's window along the tcp path).
+        accel_bound_mps2: Tcp acceleration assumed when none can be measured (first check after a reset).
+        max_speed_mps: The planned trajectory's top tcp speed (m/s; ``None``: unknown, no cap).
     """
 
     separation_m: float = 0.25
@@ -64,40 +88,73 @@ class SeparationParams:
     sensing_time_s: float = 0.0
     speed_source: str = "ee"
     metric: str = "path"
+    protect: str = "robot"
+    accel_bound_mps2: float = 10.0
+    max_speed_mps: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("separation_m", "reaction_time_s", "stopping_time_s", "human_speed_mps", "sensing_time_s"):
+        for name in ("separation_m", "reaction_time_s", "stopping_time_s", "human_speed_mps", "sensing_time_s",
+                     "accel_bound_mps2"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and 0 <= v <= 100):
                 raise ValueError(f"separation.{name} = {v!r}: expected a finite number in [0, 100]")
+        if self.reaction_time_s <= 0:
+            raise ValueError(f"separation.reaction_time_s = {self.reaction_time_s!r}: expected a time > 0 s")
+        c = self.max_speed_mps
+        bad = c is not None and (isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c))
+        if bad or (c is not None and c <= 0):
+            raise ValueError(f"separation.max_speed_mps = {c!r}: expected None or a finite speed > 0 m/s")
         t = self.stop_duration_s
         if t is not None and (
             isinstance(t, bool) or not isinstance(t, int | float) or not (math.isfinite(t) and t >= 0)
         ):
             raise ValueError(f"separation.stop_duration_s = {t!r}: expected None or a finite time >= 0 s")
-        for name, allowed in (("formula", FORMULAS), ("speed_source", SPEED_SOURCES), ("metric", METRICS)):
+        for name, allowed in (("formula", FORMULAS), ("speed_source", SPEED_SOURCES), ("metric", METRICS),
+                              ("protect", PROTECT)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"separation.{name} = {getattr(self, name)!r}: expected one of {allowed}")
 
     @property
-    def human_term_m(self) -> float:
-        """The ISO human term ``v_H (T_R + T_S + T_sense)`` (0 for the thesis formula)."""
+    def human_time_s(self) -> float:
+        """``T_R + T_S + T_sense``: how long a person keeps approaching (0 for the thesis formula)."""
         if self.formula != "iso":
             return 0.0
         ts = 2.0 * self.stopping_time_s if self.stop_duration_s is None else self.stop_duration_s
-        return self.human_speed_mps * (self.reaction_time_s + ts + self.sensing_time_s)
+        return self.reaction_time_s + ts + self.sensing_time_s
+
+    @property
+    def human_term_m(self) -> float:
+        """The ISO human term ``v_H (T_R + T_S + T_sense)`` at the default ``v_H`` (0 for the thesis formula)."""
+        return self.human_speed_mps * self.human_time_s
 
 
-def separation_distance(v_r: float, params: SeparationParams) -> float:
-    """``S_v`` (m) for a robot speed ``v_r`` (m/s) — Eq 5.2, plus the human term for ``formula="iso"``.
+def _speed(v, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} = {v!r}: expected a finite speed >= 0 m/s")
+    v = float(v)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} = {v!r}: expected a finite speed >= 0 m/s")
+    return v
+
+
+def separation_distance(v_r: float, params: SeparationParams, accel_mps2: float = 0.0,
+                        human_speed_mps: float | None = None) -> float:  # fmt: skip
+    """``S_v`` (m) for a robot speed ``v_r`` (m/s): Eq 5.2 with ``v_reach = v_r + max(a, 0)·T_R``.
+
+    Plus the human term for ``formula="iso"`` (``v_H`` = ``human_speed_mps`` or the params' default).
 
     Raises:
-        ValueError: ``v_r`` is not a finite speed ``>= 0``.
+        ValueError: ``v_r`` or ``human_speed_mps`` is not a finite speed ``>= 0``, or ``accel_mps2`` is not finite.
     """
-    if isinstance(v_r, bool) or not isinstance(v_r, int | float | np.number) or not (math.isfinite(v_r) and v_r >= 0):
-        raise ValueError(f"v_r = {v_r!r}: expected a finite speed >= 0 m/s")
+    v = _speed(v_r, "v_r")
+    if isinstance(accel_mps2, bool) or not isinstance(accel_mps2, int | float) or not math.isfinite(accel_mps2):
+        raise ValueError(f"accel_mps2 = {accel_mps2!r}: expected a finite acceleration (m/s²)")
     p = params
-    return float(v_r) * (p.reaction_time_s + p.stopping_time_s) + p.separation_m + p.human_term_m
+    vh = p.human_speed_mps if human_speed_mps is None else _speed(human_speed_mps, "human_speed_mps")
+    v_reach = v + max(float(accel_mps2), 0.0) * p.reaction_time_s
+    if p.max_speed_mps is not None:
+        v_reach = min(v_reach, max(v, p.max_speed_mps))
+    return v_reach * (p.reaction_time_s + p.stopping_time_s) + p.separation_m + vh * p.human_time_s
 
 
 class TrajectorySweep:
@@ -115,6 +172,9 @@ class TrajectorySweep:
         n_samples: ``N``.
         ee: Tcp positions of the samples ``(N, 3)`` (m, host).
         s: Cumulative tcp path length ``(N,)`` (m, host).
+        seg_travel: ``L_k = Σ_j R_j |Δq_j|`` ``(N − 1,)``: no robot point moves farther over segment ``k`` (m).
+        sigma: Cumulative ``L`` ``(N,)`` (m, host).
+        sample_capsules: The robot's capsules at every sample (:class:`~safety_gpu.WorldCapsules`, ``N`` rows).
         seg_outside: Per segment, whether its swept volume reaches outside the grid ``(N − 1,)``.
         n_runs: Number of voxel runs; ``n_swept``: voxels touched by the whole trajectory.
     """
@@ -124,8 +184,8 @@ class TrajectorySweep:
         q = volume.model.check_q(q_path, "q_path")
         if q.ndim != 2 or q.shape[0] < 2:
             raise ValueError(f"q_path must have shape (N >= 2, {volume.model.dof}), got {q.shape}")
-        if q.shape[0] >= NO_INDEX // 2:
-            raise ValueError(f"q_path has {q.shape[0]} samples; at most {NO_INDEX // 2}")
+        if q.shape[0] >= NO_INDEX // 32:
+            raise ValueError(f"q_path has {q.shape[0]} samples; at most {NO_INDEX // 32}")
         self.grid, self.volume, self.device = grid, volume, volume.device
         self.tol = 0.25 * grid.voxel_size if tol is None else float(tol)
         self.path_tolerance = float(path_tolerance)
@@ -134,6 +194,9 @@ class TrajectorySweep:
         frames = volume.kin.fk(q).cpu().numpy()
         self.ee = frames[:, _TCP, :3, 3].copy()
         self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.ee, axis=0), axis=1))])
+        self.seg_travel = np.abs(np.diff(q, axis=0)) @ volume.lever_arms
+        self.sigma = np.concatenate([[0.0], np.cumsum(self.seg_travel)])
+        self.sample_capsules = volume.world_capsules(frames)
         self.n_samples = q.shape[0]
         self.q_dev = wp.array(q.astype(np.float32), dtype=float, device=d)
         self.ee_dev = wp.array(self.ee.astype(np.float32), dtype=wp.vec3, device=d)
@@ -142,6 +205,8 @@ class TrajectorySweep:
         self.axes_dev = wp.array(axes, dtype=wp.vec3, device=d)
         self.cap_frame_dev = wp.array(volume.frame_index, dtype=wp.int32, device=d)
         self.s_dev = wp.array(self.s.astype(np.float32), dtype=float, device=d)
+        self.sigma_dev = wp.array(self.sigma.astype(np.float32), dtype=float, device=d)
+        self.seg_travel_dev = wp.array(self.seg_travel.astype(np.float32), dtype=float, device=d)
         self._build()
 
     def _build(self) -> None:
@@ -274,11 +339,19 @@ def _reserved_kernel(
 
 
 # -- the per-cycle window (Algorithm 1 + Eq 5.2) -------------------------------------------------------
-# Integer state: [0] min locate key, [1] k_cur, [2] k_end, [3] k_hint (first segment searched)
-# Float state:   [0] v_R, [1] S_v, [2] s_cur, [3] deviation bound (m), [4] lambda, [5..7] p_cur
-I_KEY, I_KCUR, I_KEND, I_HINT = range(4)
+# Integer state: [0] min locate key, [1] k_cur, [2] k_end (window / envelope end sample), [3] k_hint (first
+#   segment searched), [4] reverse motion (0 no, 1 speed, 2 distance), [5] late check (previous check > T_R ago)
+# Float state: [0] v_R, [1] S_v, [2] s_cur, [3] deviation bound (m), [4] lambda, [5..7] p_cur, [8] previous v_R,
+#   [9] σ high-water mark, [10] spatial margin (robot), [11] v_reach, [12] acceleration used, [13] σ_cur,
+#   [14] signed tcp path speed, [15] 1 once a check has run since the reset
+# Aux (written by the host before every check): [0] seconds since the previous check (< 0: none), [1] v_H
+I_KEY, I_KCUR, I_KEND, I_HINT, I_REV, I_LATE = range(6)
 F_VR, F_SV, F_SCUR, F_DEV, F_LAM, F_PX = range(6)
-N_ISTATE, N_FSTATE = 8, 16
+F_VPREV, F_SIGMAX, F_MARGIN, F_VREACH, F_ACC, F_SIGCUR, F_SPEED, F_HAVE = range(8, 16)
+A_DT, A_VH = range(2)
+N_ISTATE, N_FSTATE, N_AUX = 8, 24, 4
+KEY_CAPS = 16
+"""A hit key is ``sample·16 + capsule`` (capsule 15: the whole-cube test, unknown capsule)."""
 
 
 @wp.func
@@ -346,9 +419,19 @@ def _state_kernel(
     path: wp.array2d(dtype=float),
     lever: wp.array(dtype=float),
     s_path: wp.array(dtype=float),
-    ee_path: wp.array(dtype=wp.vec3),
+    sigma: wp.array(dtype=float),
+    seg_travel: wp.array(dtype=float),
     axes: wp.array(dtype=wp.vec3),
     cap_frame: wp.array(dtype=wp.int32),
+    t_r: float,
+    t_b: float,
+    s_d: float,
+    human_time: float,
+    fastest: int,
+    accel_bound: float,
+    speed_cap: float,
+    reverse_speed: float,
+    reverse_dist: float,
     # Data in:
     q_in: wp.array(dtype=float),
     qd_in: wp.array(dtype=float),
@@ -357,10 +440,7 @@ def _state_kernel(
     cap_a_in: wp.array(dtype=wp.vec3),
     cap_b_in: wp.array(dtype=wp.vec3),
     cap_r_in: wp.array(dtype=float),
-    t_sum: float,
-    s_d: float,
-    extra: float,
-    fastest: int,
+    aux_in: wp.array(dtype=float),
     # Data out:
     istate_out: wp.array(dtype=wp.int32),
     fstate_out: wp.array(dtype=float),
@@ -370,6 +450,8 @@ def _state_kernel(
     fstate_out[F_LAM] = lam
     fstate_out[F_DEV] = _deviation(q_in, path, lever, k, lam)
     fstate_out[F_SCUR] = s_path[k] + lam * (s_path[k + 1] - s_path[k])
+    sig = sigma[k] + lam * (sigma[k + 1] - sigma[k])
+    fstate_out[F_SIGCUR] = sig
     p = wp.transform_point(frames_in[0, 10], wp.vec3(0.0))
     fstate_out[F_PX + 0] = p[0]
     fstate_out[F_PX + 1] = p[1]
@@ -396,8 +478,40 @@ def _state_kernel(
                         vx += qd_in[j] * wp.cross(a, x - o)
                         w += qd_in[j] * a
                 speed = wp.max(speed, wp.length(vx) + cap_r_in[c] * wp.length(w))
+    # Motion-aware: the speed the robot can reach before the stop acts (it follows its trajectory for T_R).
+    dt = aux_in[A_DT]
+    acc = accel_bound
+    if dt > 0.0 and fstate_out[F_HAVE] > 0.0:
+        acc = (speed - fstate_out[F_VPREV]) / dt
+        if dt > t_r * 1.000001 and speed > 1.0e-3:
+            istate_out[I_LATE] = 1
+    acc = wp.max(acc, 0.0)
+    v_reach = wp.min(speed + acc * t_r, wp.max(speed, speed_cap))
+    margin = s_d + aux_in[A_VH] * human_time
     fstate_out[F_VR] = speed
-    fstate_out[F_SV] = speed * t_sum + s_d + extra
+    fstate_out[F_ACC] = acc
+    fstate_out[F_VREACH] = v_reach
+    fstate_out[F_MARGIN] = margin
+    fstate_out[F_SV] = v_reach * (t_r + t_b) + margin
+    fstate_out[F_VPREV] = speed
+    fstate_out[F_HAVE] = 1.0
+    # Direction along the path: q̇ projected on the segment (joint space); backwards → stop.
+    num = wp.float32(0.0)
+    den = wp.float32(0.0)
+    for j in range(6):
+        dq = path[k + 1, j] - path[k, j]
+        num += qd_in[j] * dq
+        den += dq * dq
+    udot = wp.float32(0.0)
+    if den > 0.0:
+        udot = num / den
+    fstate_out[F_SPEED] = udot * (s_path[k + 1] - s_path[k])
+    if -udot * seg_travel[k] > reverse_speed:
+        istate_out[I_REV] = 1
+    high = wp.max(fstate_out[F_SIGMAX], sig)
+    fstate_out[F_SIGMAX] = high
+    if high - sig > reverse_dist:
+        istate_out[I_REV] = 2
 
 
 @wp.kernel
@@ -405,14 +519,21 @@ def _end_kernel(
     # Model:
     s_path: wp.array(dtype=float),
     ee_path: wp.array(dtype=wp.vec3),
-    # Data in:
+    t_sum: float,
     metric_path: int,
+    robot: int,
+    # Data in:
     fstate_in: wp.array(dtype=float),
     # Data out:
     istate_out: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     if i <= istate_out[I_KCUR]:
+        return
+    if robot != 0:
+        # The braking envelope: every sample the path can reach within v_reach·(T_R + T_B), and the next one.
+        if s_path[i] - fstate_in[F_SCUR] > fstate_in[F_VREACH] * t_sum:
+            wp.atomic_min(istate_out, I_KEND, i)
         return
     sv = fstate_in[F_SV]
     dist = wp.float32(0.0)
@@ -426,20 +547,24 @@ def _end_kernel(
 
 
 def launch_window(
-    sweep: TrajectorySweep, params: SeparationParams, q, qd, jac, frames, capsules, istate, fstate
-) -> None:
-    """Launch the window kernels (locate, pick, ``v_R`` and ``S_v``, Algorithm 1 end); no host sync.
+    sweep: TrajectorySweep, params: SeparationParams, q, qd, jac, frames, capsules, aux, istate, fstate,
+    reverse_speed: float = 0.01, reverse_distance: float = 0.01,
+) -> None:  # fmt: skip
+    """Launch the window kernels (locate, pick, ``v_R``/``v_reach`` and ``S_v``, window end); no host sync.
 
     Args:
         sweep: The trajectory.
-        params: Eq 5.2 / ISO parameters.
+        params: Eq 5.2 / ISO parameters and the window variant (``protect``).
         q: Current joints ``wp.array(float32, 6)``.
         qd: Their velocities ``wp.array(float32, 6)``.
         jac: ``J_base_tcp`` ``wp.array2d(float32)`` ``(6, 6)`` at ``q``.
         frames: ``T_base_frames`` ``wp.array2d(mat44)`` ``(1, 11)`` at ``q``.
         capsules: :class:`~safety_gpu.WorldCapsules` at ``q`` (row 0, for ``speed_source="fastest"``).
-        istate: Integer state ``(8,)`` (``KEY``/``KCUR``/``KEND`` reset, ``HINT`` kept).
-        fstate: Float state ``(16,)``.
+        aux: Host inputs ``(4,)``: seconds since the previous check (< 0: none), ``v_H``.
+        istate: Integer state ``(8,)`` (``KEY``/``KCUR``/``KEND``/``REV``/``LATE`` reset, ``HINT`` kept).
+        fstate: Float state ``(24,)`` (carries the previous speed and the path high-water mark).
+        reverse_speed: A backward speed along the path (of any point, bound) above this is reverse motion (m/s).
+        reverse_distance: Falling back this far (lever-arm bound) behind the farthest position reached (m).
 
     Raises:
         ValueError: ``params`` is not a :class:`SeparationParams`.
@@ -454,11 +579,14 @@ def launch_window(
     wp.launch(
         _state_kernel,
         dim=1,
-        inputs=[sw.q_dev, sw.lever_dev, sw.s_dev, sw.ee_dev, sw.axes_dev, sw.cap_frame_dev, q, qd, jac, frames,
-                capsules.a, capsules.b, capsules.r, float(t_sum), float(p.separation_m), float(p.human_term_m),
-                int(p.speed_source == "fastest")],
+        inputs=[sw.q_dev, sw.lever_dev, sw.s_dev, sw.sigma_dev, sw.seg_travel_dev, sw.axes_dev, sw.cap_frame_dev,
+                float(p.reaction_time_s), float(p.stopping_time_s), float(p.separation_m), float(p.human_time_s),
+                int(p.speed_source == "fastest"), float(p.accel_bound_mps2),
+                float(1e9 if p.max_speed_mps is None else p.max_speed_mps), float(reverse_speed),
+                float(reverse_distance), q, qd, jac, frames, capsules.a, capsules.b, capsules.r, aux],
         outputs=[istate, fstate],
         device=d,
     )  # fmt: skip
-    wp.launch(_end_kernel, dim=sw.n_samples, inputs=[sw.s_dev, sw.ee_dev, int(p.metric == "path"), fstate],
+    wp.launch(_end_kernel, dim=sw.n_samples,
+              inputs=[sw.s_dev, sw.ee_dev, float(t_sum), int(p.metric == "path"), int(p.protect == "robot"), fstate],
               outputs=[istate], device=d)  # fmt: skip

@@ -1,13 +1,14 @@
-"""``cfw safety reproduce`` (thesis Table 5.2) and ``cfw safety bench`` (cycle-time benchmark)."""
+"""``cfw safety reproduce`` (Table 5.2), ``cfw safety scenarios`` (the scenario study), ``cfw safety bench``."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from cfw_learn import atomic_write_json, atomic_write_text
-from safety_gpu import BenchConfig, Table52Config, format_bench, reproduce_table52, run_bench
+from safety_gpu import BenchConfig, StudyConfig, Table52Config, format_bench, run_bench, run_study
 
 from ._command import RunContext, command
 
@@ -18,6 +19,12 @@ def _say(ctx: RunContext, text: str) -> None:
     (sys.stderr if ctx.json else sys.stdout).write(text + "\n")
 
 
+def _progress(ctx: RunContext, desc: str):
+    from tqdm import tqdm
+
+    return lambda items: tqdm(items, desc=desc, file=sys.stderr, disable=ctx.json)
+
+
 def _reproduce_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("experiment")
     g.add_argument("--sd", dest="cfg_separation_m", type=float, default=None, metavar="M", help="S_d in metres (0.25)")
@@ -26,31 +33,33 @@ def _reproduce_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rate", dest="cfg_camera_rate_hz", type=float, default=None, metavar="HZ", help="frame rate")
     g.add_argument("--latency", dest="cfg_camera_latency_s", type=float, default=None, metavar="S", help="latency")
     g.add_argument("--noise", dest="cfg_camera_noise_m", type=float, default=None, metavar="M", help="depth noise σ")
+    g.add_argument("--repetitions", dest="cfg_repetitions", type=int, default=None, metavar="N", help="runs per speed")
     g.add_argument("--trajectory", dest="cfg_trajectory", choices=("lin", "joint"), default=None,
                    help="tcp straight line (lin) or joint-space line (joint)")  # fmt: skip
     g.add_argument("--formula", dest="cfg_formula", choices=("thesis", "iso"), default=None, help="Eq 5.2 or ISO")
+    g.add_argument("--protect", dest="cfg_protect", choices=("robot", "tcp"), default=None,
+                   help="every capsule keeps S_d (robot) or Algorithm 1 along the tcp path (tcp)")  # fmt: skip
+    g.add_argument("--margin", dest="cfg_margin", choices=("worst", "mean"), default=None,
+                   help="T_R/T_B: the worst case or the mean of the timing model")  # fmt: skip
     g.add_argument("--stopping-time", dest="cfg_stopping_time", choices=("ramp", "literal"), default=None,
                    help="Eq 5.2 T_B: ramp equivalent (T_stop/2) or literal T_stop")  # fmt: skip
     g.add_argument("--speed-source", dest="cfg_speed_source", choices=("ee", "fastest"), default=None)
     g.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None,
-                   help="smoke size: first and last speed, 160x120 images")  # fmt: skip
+                   help="smoke size: first and last speed, one repetition, 160x120 images")  # fmt: skip
 
 
 @command(
     "safety reproduce",
-    "thesis Table 5.2: stop distance vs speed with the dynamic swept volume (S_d, voxels, sensors)",
+    "thesis Table 5.2, one configuration (S_d, voxels, sensors, timing noise); cfw reproduce table5.2 runs all",
     Table52Config,
     add_arguments=_reproduce_args,
     default_rerun="safety.rrd",
 )
 def reproduce(cfg: Table52Config, ctx: RunContext) -> dict:
-    """Run Table 5.2; writes ``table52.txt`` and returns the metrics."""
-    from tqdm import tqdm
+    """Run one Table 5.2 configuration beside the thesis' numbers; writes ``table52.txt``."""
+    from .experiments import table52
 
-    def progress(items):
-        return tqdm(items, desc="Table 5.2 speeds", file=sys.stderr, disable=ctx.json)
-
-    m = reproduce_table52(cfg, ctx.device, ctx.rerun, progress=progress)
+    m = table52.reproduce(cfg, ctx.device, ctx.rerun, progress=_progress(ctx, "Table 5.2 runs"))
     atomic_write_text(ctx.path("table52.txt"), m["table"] + "\n")
     _say(ctx, m["table"])
     util = m["workspace_utilization_dynamic_over_static"]
@@ -58,6 +67,62 @@ def reproduce(cfg: Table52Config, ctx: RunContext) -> dict:
     _say(ctx, f"never below S_d = {m['separation_cm']:.1f} cm: {m['never_below_separation']}; "
               f"dynamic/static reserved voxels: {util}")  # fmt: skip
     return m
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("study")
+    g.add_argument("--runs", dest="cfg_runs", type=int, default=None, metavar="N", help="runs (1000)")
+    g.add_argument("--tcp-runs", dest="cfg_tcp_runs", type=int, default=None, metavar="N",
+                   help="static runs repeated with protect=tcp")  # fmt: skip
+    g.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None,
+                   help="CI size: 16 runs + 6 tcp runs + 2 without zones")  # fmt: skip
+
+
+def _plot_study(res: dict, sd_cm: float, path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    recs = [r for r in res["records"] if not r["skipped"]]
+    kinds = sorted({r["kind"] for r in recs})
+    fig = Figure(figsize=(4.0 * len(kinds), 3.8), dpi=100)
+    for i, kind in enumerate(kinds):
+        ax = fig.add_subplot(1, len(kinds), i + 1)
+        for variant, color in (("robot", "C0"), ("tcp", "C3"), ("no_zones", "C2")):
+            rs = [r for r in recs if r["kind"] == kind and r["variant"] == variant]
+            if rs:
+                ax.plot([r["speed_scale"] for r in rs], [r["stop_distance_cm"] for r in rs], ".", color=color,
+                        alpha=0.6, label=f"{variant} ({len(rs)})")  # fmt: skip
+        ax.axhline(sd_cm, color="k", lw=1, ls="--", label="S_d")
+        ax.set_title(kind)
+        ax.set_xlabel("speed factor k (q̇0 × k)")
+        ax.set_ylabel("distance at rest (cm)" if i == 0 else "")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+@command("safety scenarios", "seeded scenario study: tool / elbow / forearm / walking person, speeds 1-3x, ramps",
+         StudyConfig, add_arguments=_scenario_args)  # fmt: skip
+def scenarios(cfg: StudyConfig, ctx: RunContext) -> dict:
+    """Run the study; writes ``scenarios.json`` (every run) and ``scenarios.png`` (distance at rest vs speed)."""
+    res = run_study(cfg, ctx.device, progress=_progress(ctx, "scenario runs"))
+    atomic_write_json(ctx.path("scenarios.json"), res)
+    sd_cm = 100 * cfg.separation_m
+    _plot_study(res, sd_cm, ctx.path("scenarios.png"))
+    lines = [f"{'variant/kind':18} {'runs':>5} {'stops':>5} {'< S_d':>5} {'min cm':>7} {'mean cm':>8} "
+             f"{'v@stop m/s':>10} {'slowed first':>12}"]  # fmt: skip
+    for key, e in sorted(res["summary"].items()):
+        v = e["mean_v_at_stop_decision_mps"]
+        v = "-" if v is None else format(v, ".3f")
+        lines.append(f"{key:18} {e['runs']:5d} {e['detected']:5d} {e['below_sd']:5d} {e['min_cm']:7.2f} "
+                     f"{e['mean_cm']:8.2f} {v:>10} {e['slowed_first']:12d}")  # fmt: skip
+    text = "\n".join(lines)
+    atomic_write_text(ctx.path("scenarios.txt"), text + "\n")
+    _say(ctx, text)
+    robot = [e for k, e in res["summary"].items() if k.startswith("robot/")]
+    return {"summary": res["summary"], "runs": sum(e["runs"] for e in robot),
+            "below_sd_default": sum(e["below_sd"] for e in robot), "separation_cm": sd_cm}  # fmt: skip
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:

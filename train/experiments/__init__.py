@@ -124,3 +124,4 @@ def load(name: str) -> ModuleType:
 
 # ---------------------------------------------------------------------------- the declared experiments
 # (one line each; keep them in thesis order)
+register("table5.2", "stop distance vs speed with the cell's noise", "§5.1.3, Table 5.2", "train.experiments.table52")

@@ -39,13 +39,10 @@ class Intrinsics:
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 1 <= v <= 1 << 15:
                 raise ValueError(f"intrinsics.{name} = {v!r}: expected an integer in [1, 32768] pixels")
         for name in ("fx", "fy"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.number) or not (math.isfinite(v) and v > 0):
-                raise ValueError(f"intrinsics.{name} = {v!r}: expected a finite focal length > 0 pixels")
+            if finite_scalar(getattr(self, name), f"intrinsics.{name}", "a finite focal length > 0 pixels") <= 0:
+                raise ValueError(f"intrinsics.{name} = {getattr(self, name)!r}: expected a finite focal length > 0")
         for name in ("cx", "cy"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.number) or not math.isfinite(v):
-                raise ValueError(f"intrinsics.{name} = {v!r}: expected a finite principal point (pixels)")
+            finite_scalar(getattr(self, name), f"intrinsics.{name}", "a finite principal point (pixels)")
 
     @classmethod
     def from_fov(cls, width: int, height: int, hfov_deg: float) -> Intrinsics:
@@ -73,6 +70,19 @@ def finite_scalar(x, name: str, what: str = "a finite number") -> float:
     return v
 
 
+def finite_array(x, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """``x`` as a finite float64 array (of ``shape`` if given); anything else → ValueError."""
+    try:
+        a = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=np.float64)
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not a real array
+        raise ValueError(f"{name} must be a finite real array, got {type(x).__name__}") from None
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} must be finite")
+    return a
+
+
 def check_pose(T, name: str = "T_world_sensor", tol: float = 1e-4) -> np.ndarray:
     """Validate a rigid transform ``(4, 4)``: finite, orthonormal rotation with det +1, last row ``[0 0 0 1]``.
 
@@ -93,6 +103,8 @@ def check_pose(T, name: str = "T_world_sensor", tol: float = 1e-4) -> np.ndarray
     if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3]}")
     R = T[:3, :3]
+    if np.abs(R).max() > 1.0 + tol:
+        raise ValueError(f"{name} rotation must be orthonormal (an entry is {np.abs(R).max():.3g})")
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > tol or np.linalg.det(R) < 0:
         raise ValueError(f"{name} rotation must be orthonormal with det +1 (|RᵀR − I| = {err:.2e})")
@@ -107,7 +119,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     Raises:
         ValueError: ``eye == target`` or ``up`` parallel to the viewing direction.
     """
-    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    eye, target, up = (finite_array(v, name, (3,)) for v, name in ((eye, "eye"), (target, "target"), (up, "up")))
     z = target - eye
     n = np.linalg.norm(z)
     if not np.isfinite(n) or n < 1e-9:

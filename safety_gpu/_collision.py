@@ -29,6 +29,7 @@ import warp as wp
 
 from cfw_learn import warp_module
 
+from ._camera import finite_scalar
 from ._geometry import RASTER_EPS, WorldCapsules, point_segment_dist2, segment_box_dist2
 from ._grid import Occupancy
 from ._swept import F_DEV, F_MARGIN, F_SIGCUR, I_KCUR, I_KEND, KEY_CAPS, NO_INDEX, TrajectorySweep
@@ -59,10 +60,12 @@ class SSMZones:
         d, s = tuple(self.distance_m), tuple(self.scale)
         if len(d) != len(s) or len(d) > 8:
             raise ValueError(f"ssm zones: distance_m and scale must have the same length <= 8, got {d}, {s}")
-        ok = all(isinstance(x, int | float) and math.isfinite(x) and 0 < x <= 10 for x in d)
+        d = tuple(_real_or_nan(x) for x in d)
+        ok = all(0 < x <= 10 for x in d)
         if not ok or any(b <= a for a, b in zip(d, d[1:], strict=False)):
             raise ValueError(f"ssm zones: distance_m = {d}: expected strictly increasing radii in (0, 10] m")
-        ok = all(isinstance(x, int | float) and math.isfinite(x) and 0 <= x <= 1 for x in s)
+        s = tuple(_real_or_nan(x) for x in s)
+        ok = all(0 <= x <= 1 for x in s)
         if not ok or any(b < a for a, b in zip(s, s[1:], strict=False)):
             raise ValueError(f"ssm zones: scale = {s}: expected non-decreasing scales in [0, 1]")
         object.__setattr__(self, "distance_m", tuple(float(x) for x in d))
@@ -81,6 +84,13 @@ class SSMZones:
             if distance < d:
                 return s
         return 1.0
+
+
+def _real_or_nan(x) -> float:
+    try:
+        return finite_scalar(x, "zone value")
+    except ValueError:
+        return float("nan")
 
 
 @wp.func
@@ -339,10 +349,10 @@ def check_collision(
     """
     if occ.grid != sweep.grid:
         raise ValueError("occupancy and sweep must use the same VoxelGrid")
-    if not (isinstance(ssm_reach, int | float) and math.isfinite(ssm_reach) and 0 <= ssm_reach <= 10):
+    if not 0 <= finite_scalar(ssm_reach, "ssm_reach", "a distance in [0, 10] m") <= 10:
         raise ValueError(f"ssm_reach = {ssm_reach!r}: expected a distance in [0, 10] m")
     pad = sweep.path_tolerance if pad is None else pad
-    if not (isinstance(pad, int | float) and math.isfinite(pad) and 0 <= pad <= 1):
+    if not 0 <= finite_scalar(pad, "pad", "a path deviation in [0, 1] m") <= 1:
         raise ValueError(f"pad = {pad!r}: expected a path deviation in [0, 1] m")
     d = sweep.device.warp
     out.reset(record_hits)

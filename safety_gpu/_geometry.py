@@ -228,14 +228,14 @@ def _capsule_box_distance_kernel(
 def _as_f32(x, name: str, shape_tail: tuple[int, ...]) -> np.ndarray:
     try:
         a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not a numeric array
         raise ValueError(f"{name} must be a numeric array with trailing shape {shape_tail}, got {x!r:.60}") from None
     if a.ndim == len(shape_tail):
         a = a[None]
     if a.ndim != len(shape_tail) + 1 or a.shape[1:] != shape_tail:
         raise ValueError(f"{name} must have shape (N, {', '.join(map(str, shape_tail))}), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} must be finite")
+    if not np.isfinite(a).all() or (np.abs(a) > 1e30).any():
+        raise ValueError(f"{name} must be finite (and within float32 range)")
     return a.astype(np.float32)
 
 
@@ -263,7 +263,13 @@ def capsule_box_distance(
     dev = resolve_device(device)
     warp_module()  # Warp is initialized (quietly) at first use, never at import
     a, b = _as_f32(cap_a, "cap_a", (3,)), _as_f32(cap_b, "cap_b", (3,))
-    r = np.atleast_1d(np.asarray(cap_r, dtype=np.float64)).astype(np.float32)
+    try:
+        r = np.atleast_1d(np.asarray(cap_r, dtype=np.float64))
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not radii
+        raise ValueError(f"cap_r must be a numeric array (K,), got {type(cap_r).__name__}") from None
+    if (np.abs(r) > 1e30).any():
+        raise ValueError("cap_r must be within float32 range")
+    r = r.astype(np.float32)
     if a.shape != b.shape or r.shape != (a.shape[0],):
         raise ValueError(
             f"cap_a, cap_b, cap_r must have shapes (K, 3), (K, 3), (K,); got {a.shape}, {b.shape}, {r.shape}"

@@ -73,12 +73,8 @@ class VoxelGrid:
             o = np.full(1, np.nan)
         if o.shape != (3,) or not np.isfinite(o).all():
             raise ValueError(f"grid.origin = {self.origin!r}: expected 3 finite coordinates (m)")
-        s = self.voxel_size
-        if (
-            isinstance(s, bool)
-            or not isinstance(s, int | float | np.number)
-            or not (math.isfinite(s) and 1e-4 <= s <= 1.0)
-        ):
+        s = finite_scalar(self.voxel_size, "grid.voxel_size", "a voxel edge in [0.0001, 1] m")
+        if not 1e-4 <= s <= 1.0:
             raise ValueError(f"grid.voxel_size = {s!r}: expected a voxel edge in [0.0001, 1] m")
         d = tuple(self.dims)
         if len(d) != 3 or any(isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1 for n in d):
@@ -419,24 +415,35 @@ def voxelize_points(
     Raises:
         ValueError: Bad shapes/dtypes, a non-rigid pose, bad ``sensor``/``self_row``/``margin``.
     """
+    return launch_points(occ, prepare_points(occ, points, T_world_sensor), sensor, self_capsules, self_row, margin)
+
+
+def prepare_points(occ: Occupancy, points, T_world_sensor=None) -> tuple:
+    """Validate a cloud and its pose and put the cloud on ``occ``'s device (no kernel launch)."""
     dev = occ.device.warp
-    s = occ.check_sensor(sensor)
     T = _pose32(np.eye(4) if T_world_sensor is None else T_world_sensor, "T_world_sensor", occ.grid)
     if isinstance(points, wp.array):
         if points.dtype != wp.vec3 or points.ndim != 1 or str(points.device) != dev:
             raise ValueError(f"points as wp.array must be vec3, 1-D, on {dev}; got {points.dtype}, {points.device}")
-        pts = points
-    else:
-        try:
-            p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points)
-        except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not points
-            raise ValueError(f"points must be a numeric (N, 3) array, got {type(points).__name__}") from None
-        if p.dtype.kind not in "fiu" or p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"points must be a numeric (N, 3) array, got dtype {p.dtype}, shape {p.shape}")
-        pts = wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev)
+        return points, T
+    try:
+        p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points)
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not points
+        raise ValueError(f"points must be a numeric (N, 3) array, got {type(points).__name__}") from None
+    if p.dtype.kind not in "fiu" or p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be a numeric (N, 3) array, got dtype {p.dtype}, shape {p.shape}")
+    return wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev), T
+
+
+def launch_points(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
+                  self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+    """Voxelize a cloud from :func:`prepare_points`; returns its point count."""
+    dev = occ.device.warp
+    s = occ.check_sensor(sensor)
+    pts, T = prepared
+    extra = _self_args(self_capsules, self_row, margin, dev)
     if pts.shape[0] == 0:
         return 0
-    extra = _self_args(self_capsules, self_row, margin, dev)
     origin, voxel, dims = occ.grid.wp_params()
     wp.launch(
         _points_kernel(self_capsules is not None),
@@ -569,8 +576,14 @@ def voxelize_depth(
     Raises:
         ValueError: Bad image, intrinsics, pose, ranges or self-removal arguments.
     """
+    prepared = prepare_depth(occ, depth, intrinsics, T_world_cam, depth_scale, min_range, max_range)
+    return launch_depth(occ, prepared, sensor, self_capsules, self_row, margin)
+
+
+def prepare_depth(occ: Occupancy, depth, intrinsics: Intrinsics, T_world_cam, depth_scale: float = 1.0,
+                  min_range: float = 0.05, max_range: float = 10.0) -> tuple:  # fmt: skip
+    """Validate a depth frame, its pose and ranges and put the image on ``occ``'s device (no kernel launch)."""
     dev = occ.device.warp
-    s = occ.check_sensor(sensor)
     img = depth_array(depth, intrinsics, dev)
     T = _pose32(T_world_cam, "T_world_cam", occ.grid)
     depth_scale, min_range, max_range = (
@@ -583,14 +596,22 @@ def voxelize_depth(
         raise ValueError(
             f"need depth_scale > 0 and max_range > min_range, got {depth_scale}, [{min_range}, {max_range}]"
         )
+    return img, wp.vec4(*intrinsics.as_vec4()), T, depth_scale, min_range, max_range
+
+
+def launch_depth(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
+                 self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+    """Voxelize a depth frame from :func:`prepare_depth`; returns its pixel count."""
+    dev = occ.device.warp
+    s = occ.check_sensor(sensor)
+    img, intr, T, depth_scale, min_range, max_range = prepared
     extra = _self_args(self_capsules, self_row, margin, dev)
     origin, voxel, dims = occ.grid.wp_params()
     wp.launch(
         _depth_kernel(img.dtype == wp.uint16, self_capsules is not None),
         dim=img.shape,
-        inputs=[origin, voxel, dims, img, wp.vec4(*intrinsics.as_vec4()), float(depth_scale), float(min_range),
-                float(max_range), T, s, *extra],
+        inputs=[origin, voxel, dims, img, intr, float(depth_scale), float(min_range), float(max_range), T, s, *extra],
         outputs=[occ.bits, occ.extent, occ.counters],
         device=dev,
-    )  # fmt: skip
+    )
     return int(img.shape[0] * img.shape[1])

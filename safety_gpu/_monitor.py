@@ -25,7 +25,16 @@ import warp as wp
 from ._camera import Intrinsics, finite_scalar
 from ._collision import H_COUNT, H_DYN, H_STATIC, CollisionBuffers, SSMZones, check_collision
 from ._geometry import WorldCapsules
-from ._grid import C_OUT_OF_GRID, C_SELF, C_VOXELIZED, Occupancy, voxelize_depth, voxelize_points
+from ._grid import (
+    C_OUT_OF_GRID,
+    C_SELF,
+    C_VOXELIZED,
+    Occupancy,
+    launch_depth,
+    launch_points,
+    prepare_depth,
+    prepare_points,
+)
 from ._swept import (
     A_DT,
     A_VH,
@@ -144,8 +153,8 @@ class MonitorConfig:
             raise ValueError("MonitorConfig.separation / .ssm must be SeparationParams / SSMZones")
         for name in ("max_sensor_age_s", "self_margin_m", "limit_tolerance_rad", "speed_tolerance",
                      "reverse_speed_mps", "reverse_distance_m", "min_valid_fraction"):  # fmt: skip
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and 0 <= v <= 10):
+            v = finite_scalar(getattr(self, name), f"monitor.{name}", "a finite number in [0, 10]")
+            if not 0 <= v <= 10:
                 raise ValueError(f"monitor.{name} = {v!r}: expected a finite number in [0, 10]")
         if self.min_valid_fraction > 1:
             raise ValueError(f"monitor.min_valid_fraction = {self.min_valid_fraction!r}: expected a fraction in [0, 1]")
@@ -155,7 +164,7 @@ class MonitorConfig:
         if not isinstance(self.backtrack_segments, int) or self.backtrack_segments < 0:
             raise ValueError(f"monitor.backtrack_segments = {self.backtrack_segments!r}: expected an integer >= 0")
         d = self.max_path_deviation_m
-        if d is not None and not (isinstance(d, int | float) and math.isfinite(d) and 0 <= d <= 1):
+        if d is not None and not 0 <= finite_scalar(d, "monitor.max_path_deviation_m", "None or [0, 1] m") <= 1:
             raise ValueError(f"monitor.max_path_deviation_m = {d!r}: expected None or a distance in [0, 1] m")
 
 
@@ -421,6 +430,7 @@ class SafetyMonitor:
         self._last_q: np.ndarray | None = None
         self._t_check: float | None = None
         self._t_device: float | None = None
+        self._n_unknown = self._n_faults = 0
         self.occ.clear()
         self.istate.zero_()
         self.fstate.zero_()
@@ -446,24 +456,27 @@ class SafetyMonitor:
         frames = self.volume.kin32.fk(qc[None])
         return self.volume.world_capsules(frames, out=self._caps_sensor[s])
 
-    def _update(self, sensor, t_capture, q_capture, voxelize) -> bool:
-        """The state machine: validate, voxelize, and mark the sensor valid or faulted (never raises)."""
+    def _update(self, sensor, t_capture, q_capture, prepare, launch) -> bool:
+        """The state machine: validate (host only), self-removal FK, voxelize; valid or faulted; never raises."""
         try:
             s = self.occ.check_sensor(sensor)
         except Exception as e:  # noqa: BLE001 - an unknown sensor index cannot be blamed on a sensor
-            log.warning("frame for unknown sensor %r rejected: %s", sensor, _describe(e))
+            self._n_unknown += 1
+            (log.warning if self._n_unknown == 1 else log.debug)("frame for unknown sensor rejected: %s", _describe(e))
             return False
         try:
             t = finite_scalar(t_capture, "t_capture", "a finite time (s)")
             prev = self._t_accepted[s]
             if prev is not None and not t > prev:
                 raise ValueError(f"t_capture = {t!r} is not after the sensor's previous frame (t = {prev!r})")
+            prepared = prepare()
             caps = self._self_capsules(s, q_capture)
             self.occ.clear(s)
-            n_inputs = voxelize(s, caps)
+            n_inputs = launch(prepared, s, caps)
         except Exception as e:  # noqa: BLE001 - a frame that fails in any way faults its sensor: STOP
             if self._fault[s] is None:
-                log.warning("sensor %d frame rejected: %s", s, _describe(e))
+                self._n_faults += 1
+                (log.warning if self._n_faults <= 3 else log.debug)("sensor %d frame rejected: %s", s, _describe(e))
             self._fault[s] = _describe(e)
             return False
         need = max(self.config.min_valid_points, math.ceil(self.config.min_valid_fraction * n_inputs))
@@ -495,21 +508,24 @@ class SafetyMonitor:
             until it delivers a valid frame).
         """
 
-        def run(s: int, caps) -> int:
-            return voxelize_depth(self.occ, depth, intrinsics, T_world_cam, sensor=s, depth_scale=depth_scale,
-                                  min_range=min_range, max_range=max_range, self_capsules=caps,
-                                  margin=self.config.self_margin_m)  # fmt: skip
+        def prepare():
+            return prepare_depth(self.occ, depth, intrinsics, T_world_cam, depth_scale, min_range, max_range)
 
-        return self._update(sensor, t_capture, q_capture, run)
+        def launch(prepared, s: int, caps) -> int:
+            return launch_depth(self.occ, prepared, s, caps, margin=self.config.self_margin_m)
+
+        return self._update(sensor, t_capture, q_capture, prepare, launch)
 
     def update_points(self, sensor: int, points, T_world_sensor, t_capture: float, q_capture=None) -> bool:
         """Replace one sensor's voxels with a point cloud ``(N, 3)``; see :meth:`update_depth`."""
 
-        def run(s: int, caps) -> int:
-            return voxelize_points(self.occ, points, T_world_sensor, sensor=s, self_capsules=caps,
-                                   margin=self.config.self_margin_m)  # fmt: skip
+        def prepare():
+            return prepare_points(self.occ, points, T_world_sensor)
 
-        return self._update(sensor, t_capture, q_capture, run)
+        def launch(prepared, s: int, caps) -> int:
+            return launch_points(self.occ, prepared, s, caps, margin=self.config.self_margin_m)
+
+        return self._update(sensor, t_capture, q_capture, prepare, launch)
 
     # -- the check ----------------------------------------------------------------------------------
     def _check_limits(self, q: np.ndarray, name: str) -> None:

@@ -19,7 +19,6 @@ of the nearest sub-sample, so each sub-sample's capsules are inflated by ``δ = 
 """
 
 import logging
-import math
 from dataclasses import dataclass
 from functools import cache
 
@@ -29,6 +28,7 @@ import warp as wp
 
 from cfw_learn import FRAMES, LINKS, Device, Kinematics, RobotModel, resolve_device, warp_module
 
+from ._camera import finite_scalar
 from ._geometry import RASTER_EPS, WorldCapsules, cube_hits_capsule
 from ._grid import VoxelGrid
 
@@ -120,7 +120,7 @@ class RobotVolume:
         Raises:
             ValueError: Non-finite ``dq`` or ``tol`` outside ``(0, 1]`` m.
         """
-        if not (isinstance(tol, int | float) and math.isfinite(tol) and 0.0 < tol <= 1.0):
+        if not 0.0 < finite_scalar(tol, "tol", "a sweep tolerance in (0, 1] m") <= 1.0:
             raise ValueError(f"tol = {tol!r}: expected a sweep tolerance in (0, 1] m")
         dq = np.atleast_2d(np.asarray(dq, dtype=np.float64))
         if not np.isfinite(dq).all():
@@ -270,7 +270,7 @@ def sweep_instances(volume: RobotVolume, q_paths, tol: float, pad: float = 0.0) 
         raise ValueError(f"q_paths must have shape (B, N >= 2, {volume.model.dof}), got {q.shape}")
     if not np.isfinite(q).all():
         raise ValueError("q_paths must be finite")
-    if not (isinstance(pad, int | float) and math.isfinite(pad) and 0.0 <= pad <= 1.0):
+    if not 0.0 <= finite_scalar(pad, "pad", "a radius pad in [0, 1] m") <= 1.0:
         raise ValueError(f"pad = {pad!r}: expected a radius pad in [0, 1] m")
     B, N, _ = q.shape
     dq = (q[:, 1:] - q[:, :-1]).reshape(-1, q.shape[2])

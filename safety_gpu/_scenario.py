@@ -32,7 +32,7 @@ import torch
 
 from cfw_learn import FRAMES, Config, check, pose_error
 
-from ._camera import Intrinsics, look_at
+from ._camera import Intrinsics, finite_scalar, look_at
 from ._geometry import capsule_box_distance
 from ._monitor import SafetyMonitor, SafetyResult
 from ._robot_volume import RobotVolume
@@ -127,10 +127,14 @@ class CellTiming(Config):
     def validate(self) -> None:
         """Check ranges (names the field and value)."""
         super().validate()
-        check(0.0005 <= self.control_dt_s <= 0.1, "timing.control_dt_s", self.control_dt_s, "[0.0005, 0.1] s")
+        for name in ("control_dt_s", "brake_ramp_s", "brake_spread", "brake_clip"):
+            finite_scalar(getattr(self, name), f"timing.{name}")
         for name in ("detect_cycle_s", "robot_reaction_s"):
-            lo, hi = getattr(self, name)
+            pair = getattr(self, name)
+            check(isinstance(pair, tuple | list) and len(pair) == 2, f"timing.{name}", pair, "a pair (lo, hi) in s")
+            lo, hi = (finite_scalar(v, f"timing.{name}", "a time in s") for v in pair)
             check(0.0 <= lo <= hi <= 1.0, f"timing.{name}", (lo, hi), "(lo, hi) with 0 <= lo <= hi <= 1 s")
+        check(0.0005 <= self.control_dt_s <= 0.1, "timing.control_dt_s", self.control_dt_s, "[0.0005, 0.1] s")
         check(self.detect_cycle_s[0] >= self.control_dt_s, "timing.detect_cycle_s", self.detect_cycle_s,
               "cycles no shorter than control_dt_s")  # fmt: skip
         check(self.detect_latency in ("cycle", "none"), "timing.detect_latency", self.detect_latency,

@@ -9,7 +9,6 @@ uint16 millimetre image). ``rate_hz`` and ``latency_s`` are used by the scenario
 captured and when it reaches the safety monitor.
 """
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +16,7 @@ import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
-from ._camera import Intrinsics, check_pose
+from ._camera import Intrinsics, check_pose, finite_array, finite_scalar
 from ._geometry import WorldCapsules, ray_box, ray_capsule
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
@@ -38,13 +37,12 @@ class Box:
     rotation: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
     def __post_init__(self) -> None:
-        c, h = np.asarray(self.center, float), np.asarray(self.half_size, float)
-        if c.shape != (3,) or not np.isfinite(c).all():
-            raise ValueError(f"box.center = {self.center!r}: expected 3 finite coordinates (m)")
-        if h.shape != (3,) or not np.isfinite(h).all() or (h <= 0).any():
+        finite_array(self.center, "box.center", (3,))
+        h = finite_array(self.half_size, "box.half_size", (3,))
+        if (h <= 0).any():
             raise ValueError(f"box.half_size = {self.half_size!r}: expected 3 finite half extents > 0 m")
         T = np.eye(4)
-        T[:3, :3] = np.asarray(self.rotation, float)
+        T[:3, :3] = finite_array(self.rotation, "box.rotation", (3, 3))
         check_pose(T, "box.rotation")
 
     @classmethod
@@ -85,11 +83,11 @@ class DepthCamera:
         object.__setattr__(self, "_pose", check_pose(self.T_world_cam, "camera.T_world_cam"))
         for name in ("rate_hz", "max_range"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if finite_scalar(v, f"camera.{name}", "a finite number > 0") <= 0:
                 raise ValueError(f"camera.{name} = {v!r}: expected a finite number > 0")
         for name in ("latency_s", "phase_s", "noise_std_m", "noise_rel", "quantum_m"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            if finite_scalar(v, f"camera.{name}", "a finite number >= 0") < 0:
                 raise ValueError(f"camera.{name} = {v!r}: expected a finite number >= 0")
 
     @property

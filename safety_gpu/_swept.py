@@ -25,7 +25,6 @@ The static baseline reserves every segment from ``k_cur`` to the end (released a
 """
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +32,7 @@ import warp as wp
 
 from cfw_learn import FRAMES
 
+from ._camera import finite_scalar
 from ._grid import VoxelGrid, decode_bits
 from ._robot_volume import InstanceLayout, RobotVolume, raster_launch, sweep_instances
 
@@ -77,6 +77,8 @@ class SeparationParams:
             (Algorithm 1's window along the tcp path).
         accel_bound_mps2: Tcp acceleration assumed when none can be measured (first check after a reset).
         max_speed_mps: The planned trajectory's top tcp speed (m/s; ``None``: unknown, no cap).
+        motion_aware: Use ``v_reach``; ``False`` is Eq 5.2 with the current speed only (for comparison: a robot
+            still speeding up stops closer than ``S_d``).
     """
 
     separation_m: float = 0.25
@@ -91,23 +93,23 @@ class SeparationParams:
     protect: str = "robot"
     accel_bound_mps2: float = 10.0
     max_speed_mps: float | None = None
+    motion_aware: bool = True
 
     def __post_init__(self) -> None:
         for name in ("separation_m", "reaction_time_s", "stopping_time_s", "human_speed_mps", "sensing_time_s",
                      "accel_bound_mps2"):  # fmt: skip
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and 0 <= v <= 100):
+            v = finite_scalar(getattr(self, name), f"separation.{name}", "a finite number in [0, 100]")
+            if not 0 <= v <= 100:
                 raise ValueError(f"separation.{name} = {v!r}: expected a finite number in [0, 100]")
         if self.reaction_time_s <= 0:
             raise ValueError(f"separation.reaction_time_s = {self.reaction_time_s!r}: expected a time > 0 s")
+        if not isinstance(self.motion_aware, bool):
+            raise ValueError(f"separation.motion_aware = {self.motion_aware!r}: expected True or False")
         c = self.max_speed_mps
-        bad = c is not None and (isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c))
-        if bad or (c is not None and c <= 0):
+        if c is not None and finite_scalar(c, "separation.max_speed_mps", "None or a finite speed > 0 m/s") <= 0:
             raise ValueError(f"separation.max_speed_mps = {c!r}: expected None or a finite speed > 0 m/s")
         t = self.stop_duration_s
-        if t is not None and (
-            isinstance(t, bool) or not isinstance(t, int | float) or not (math.isfinite(t) and t >= 0)
-        ):
+        if t is not None and finite_scalar(t, "separation.stop_duration_s", "None or a finite time >= 0 s") < 0:
             raise ValueError(f"separation.stop_duration_s = {t!r}: expected None or a finite time >= 0 s")
         for name, allowed in (("formula", FORMULAS), ("speed_source", SPEED_SOURCES), ("metric", METRICS),
                               ("protect", PROTECT)):  # fmt: skip
@@ -129,10 +131,8 @@ class SeparationParams:
 
 
 def _speed(v, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} = {v!r}: expected a finite speed >= 0 m/s")
-    v = float(v)
-    if not (math.isfinite(v) and v >= 0):
+    v = finite_scalar(v, name, "a finite speed >= 0 m/s")
+    if v < 0:
         raise ValueError(f"{name} = {v!r}: expected a finite speed >= 0 m/s")
     return v
 
@@ -147,11 +147,10 @@ def separation_distance(v_r: float, params: SeparationParams, accel_mps2: float 
         ValueError: ``v_r`` or ``human_speed_mps`` is not a finite speed ``>= 0``, or ``accel_mps2`` is not finite.
     """
     v = _speed(v_r, "v_r")
-    if isinstance(accel_mps2, bool) or not isinstance(accel_mps2, int | float) or not math.isfinite(accel_mps2):
-        raise ValueError(f"accel_mps2 = {accel_mps2!r}: expected a finite acceleration (m/s²)")
+    accel_mps2 = finite_scalar(accel_mps2, "accel_mps2", "a finite acceleration (m/s²)")
     p = params
     vh = p.human_speed_mps if human_speed_mps is None else _speed(human_speed_mps, "human_speed_mps")
-    v_reach = v + max(float(accel_mps2), 0.0) * p.reaction_time_s
+    v_reach = v + (max(float(accel_mps2), 0.0) * p.reaction_time_s if p.motion_aware else 0.0)
     if p.max_speed_mps is not None:
         v_reach = min(v_reach, max(v, p.max_speed_mps))
     return v_reach * (p.reaction_time_s + p.stopping_time_s) + p.separation_m + vh * p.human_time_s
@@ -430,6 +429,7 @@ def _state_kernel(
     fastest: int,
     accel_bound: float,
     speed_cap: float,
+    aware: float,
     reverse_speed: float,
     reverse_dist: float,
     # Data in:
@@ -485,7 +485,7 @@ def _state_kernel(
         acc = (speed - fstate_out[F_VPREV]) / dt
         if dt > t_r * 1.000001 and speed > 1.0e-3:
             istate_out[I_LATE] = 1
-    acc = wp.max(acc, 0.0)
+    acc = wp.max(acc, 0.0) * aware
     v_reach = wp.min(speed + acc * t_r, wp.max(speed, speed_cap))
     margin = s_d + aux_in[A_VH] * human_time
     fstate_out[F_VR] = speed
@@ -582,7 +582,7 @@ def launch_window(
         inputs=[sw.q_dev, sw.lever_dev, sw.s_dev, sw.sigma_dev, sw.seg_travel_dev, sw.axes_dev, sw.cap_frame_dev,
                 float(p.reaction_time_s), float(p.stopping_time_s), float(p.separation_m), float(p.human_time_s),
                 int(p.speed_source == "fastest"), float(p.accel_bound_mps2),
-                float(1e9 if p.max_speed_mps is None else p.max_speed_mps), float(reverse_speed),
+                float(1e9 if p.max_speed_mps is None else p.max_speed_mps), float(p.motion_aware), float(reverse_speed),
                 float(reverse_distance), q, qd, jac, frames, capsules.a, capsules.b, capsules.r, aux],
         outputs=[istate, fstate],
         device=d,

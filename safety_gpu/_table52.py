@@ -8,6 +8,7 @@ stop distances and the comparison with them live beside the registered experimen
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Callable
@@ -69,6 +70,8 @@ class Table52Config(Config):
         stopping_time: ``"ramp"``: ``T_B`` is the ramp's equivalent ``T_stop/2`` (exact for this braking model);
             ``"literal"``: ``T_B = T_stop`` (over-reserves ``v·T_stop/2``).
         accel_time_s: Ramp-up duration (s).
+        motion_aware: Eq 5.2 with the speed the robot can reach before the stop acts (``False``: the current
+            speed, the thesis' formula read literally).
         formula: ``"thesis"`` (Eq 5.2) or ``"iso"`` (adds the human term).
         protect: ``"robot"`` (every capsule keeps ``S_d``) or ``"tcp"`` (thesis Algorithm 1 along the tcp path).
         speed_source: ``"ee"`` or ``"fastest"``.
@@ -111,6 +114,7 @@ class Table52Config(Config):
     margin: str = "worst"
     stopping_time: str = "ramp"
     accel_time_s: float = 0.2
+    motion_aware: bool = True
     formula: str = "thesis"
     protect: str = "robot"
     speed_source: str = "ee"
@@ -177,7 +181,8 @@ class Table52Config(Config):
         return SeparationParams(self.separation_m, tr, tb, self.formula,
                                 stop_duration_s=2.0 * self.timing.stopping_time("worst"), sensing_time_s=age,
                                 speed_source=self.speed_source, metric=self.metric, protect=self.protect,
-                                accel_bound_mps2=accel_bound_mps2, max_speed_mps=max_speed_mps)  # fmt: skip
+                                accel_bound_mps2=accel_bound_mps2, max_speed_mps=max_speed_mps,
+                                motion_aware=self.motion_aware)  # fmt: skip
 
     def margin_self(self) -> float:
         """The self-removal margin actually used (m)."""
@@ -186,6 +191,14 @@ class Table52Config(Config):
     def grid(self) -> VoxelGrid:
         """The cell grid at ``voxel_size``."""
         return default_grid(self.voxel_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _lin_path(tool: str, start: tuple, end: tuple, q_seed: tuple, step: float) -> np.ndarray:
+    """The IK of a ``lin`` path (host arithmetic, the same on every device), solved once per process."""
+    path = lin_path(RobotVolume(load_kr10(tool), "cpu"), start, end, q_seed, step)
+    path.setflags(write=False)
+    return path
 
 
 class Experiment:
@@ -197,7 +210,8 @@ class Experiment:
         self.model = load_kr10(cfg.tool)
         self.volume = RobotVolume(self.model, self.device)
         if cfg.trajectory == "lin":
-            self.q_path = lin_path(self.volume, cfg.start_xyz, cfg.end_xyz, cfg.q_seed, cfg.path_step_m)
+            self.q_path = _lin_path(cfg.tool, tuple(cfg.start_xyz), tuple(cfg.end_xyz), tuple(cfg.q_seed),
+                                    float(cfg.path_step_m))  # fmt: skip
         else:
             self.q_path = np.linspace(cfg.q_seed, cfg.q_end, 200)
         self.grid = cfg.grid()

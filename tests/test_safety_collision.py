@@ -1,9 +1,10 @@
 """Collision check vs a brute force: every world voxel vs every capsule at every sub-sample of every segment.
 
 The brute force recomputes everything the monitor decides, independently of the kernels: the window
-(Eq 5.2 + path length), the sub-voxel boxes of the occupied voxels from the raw points, and for every
-(voxel, capsule instance) pair the exact segment–box distance by ternary search in float64. Scenes with a
-pair within 1e-5 m of the decision threshold (float32 ties) are redrawn.
+(Eq 5.2 + path length, or the braking envelope), the sub-voxel boxes of the occupied voxels from the raw
+points, and for every (voxel, capsule instance) pair the exact segment–box distance by ternary search in
+float64; for ``protect="robot"`` also every (voxel, capsule, envelope sample) against the ``S_d`` margin (no
+culling). Scenes with a pair within 1e-5 m of a decision threshold (float32 ties) are redrawn.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from safety_gpu import (
 )
 
 GRID = VoxelGrid((-1.6, -1.6, -0.2), 0.03, (107, 107, 74))
-SEP = SeparationParams(separation_m=0.10, reaction_time_s=0.02, stopping_time_s=0.1)
+SEP = SeparationParams(separation_m=0.10, reaction_time_s=0.02, stopping_time_s=0.1, protect="tcp", accel_bound_mps2=0)
+SEP_ROBOT = SeparationParams(separation_m=0.10, reaction_time_s=0.02, stopping_time_s=0.1, accel_bound_mps2=0)
 TOL, PAD = 0.01, 0.002
 
 
@@ -92,8 +94,8 @@ def _instances(vol, q0, q1):
     return a.reshape(-1, 3).astype(np.float64), b.reshape(-1, 3).astype(np.float64), r
 
 
-def _window(model, vol, sweep, q, qd):
-    """Locate (nearest segment by the lever-arm deviation), Eq 5.2 and the path-length window."""
+def _window(model, vol, sweep, q, qd, robot: bool = False):
+    """Locate (nearest segment by the lever-arm deviation), Eq 5.2 and the path-length window / envelope."""
     P = sweep.q_path
     dq = P[1:] - P[:-1]
     lam = np.clip(((q - P[:-1]) * dq).sum(1) / (dq * dq).sum(1), 0, 1)
@@ -105,8 +107,16 @@ def _window(model, vol, sweep, q, qd):
     s_cur = sweep.s[k] + lam[k] * (sweep.s[k + 1] - sweep.s[k])
     _, J = vol.kin.fk_jacobian(q)
     v = float(np.linalg.norm(J.numpy()[:3] @ qd))
-    S_v = v * (SEP.reaction_time_s + SEP.stopping_time_s) + SEP.separation_m
-    k_end = next((i for i in range(k + 1, sweep.n_samples) if sweep.s[i] - s_cur >= S_v), sweep.n_samples - 1)
+    T = SEP.reaction_time_s + SEP.stopping_time_s
+    S_v = v * T + SEP.separation_m
+    if robot:
+        ahead = (i for i in range(k + 1, sweep.n_samples) if sweep.s[i] - s_cur > v * T)
+        k_end = next(ahead, sweep.n_samples - 1)
+        near = [abs(sweep.s[i] - s_cur - v * T) < 1e-5 for i in range(k + 1, sweep.n_samples)]
+        if any(near):  # float32 tie at the envelope end
+            return None
+    else:
+        k_end = next((i for i in range(k + 1, sweep.n_samples) if sweep.s[i] - s_cur >= S_v), sweep.n_samples - 1)
     return k, k_end, s_cur, S_v, v
 
 
@@ -177,3 +187,63 @@ def test_collision_equals_brute_force(setup):
         outcomes["hit" if first_dyn is not None else "clear"] += 1
         scenes += 1
     assert outcomes["hit"] >= 4 and outcomes["clear"] >= 4, outcomes
+
+
+def test_robot_envelope_and_margin_equal_brute_force(setup):
+    """protect="robot": the first envelope segment that meets a point box, or the first envelope sample at which
+    any capsule (+ half its adjacent segments' lever-arm travel, the path pad, RASTER_EPS) comes within S_d of
+    one — every voxel × every capsule × every sample, no culling."""
+    model, vol, sweep = setup
+    cfg = MonitorConfig(separation=SEP_ROBOT, ssm_enabled=False, self_filter=False, max_sensor_age_s=1.0)
+    mon = SafetyMonitor(sweep, 1, cfg)
+    inst = [_instances(vol, sweep.q_path[k], sweep.q_path[k + 1]) for k in range(sweep.n_segments)]
+    A, B, R = (x.astype(np.float64) for x in vol.world_capsules_q(sweep.q_path).numpy())  # (N, K, 3), (N, K)
+    L = np.abs(np.diff(sweep.q_path, axis=0)) @ vol.lever_arms
+    h = 0.5 * np.maximum(np.r_[0.0, L], np.r_[L, 0.0])
+    rng = np.random.default_rng(8)
+    outcomes, scenes = {"envelope": 0, "margin": 0, "clear": 0}, 0
+    while scenes < 16:
+        k = int(rng.integers(0, sweep.n_segments - 3))
+        lam = float(rng.uniform(0, 1))
+        q = sweep.q_path[k] + lam * (sweep.q_path[k + 1] - sweep.q_path[k])
+        qd = (sweep.q_path[k + 1] - sweep.q_path[k]) * rng.uniform(0, 8)
+        j = int(rng.integers(k, sweep.n_samples))
+        c = int(rng.integers(0, vol.n_caps))
+        centre = 0.5 * (A[j, c] + B[j, c]) + rng.normal(0, 0.06 + 0.12 * (scenes % 3), 3)
+        pts = (centre + rng.normal(0, 0.03, (int(rng.integers(3, 20)), 3))).astype(np.float32)
+        uv, blo, bhi, corner = _voxel_boxes(pts)
+        w = _window(model, vol, sweep, q, qd, robot=True)
+        if w is None:
+            continue
+        k0, kb, s_cur, S_v, v = w
+        env, ties = None, False
+        for kk in range(k0, kb):
+            Ai, Bi, Ri = inst[kk]
+            d_box = _box_dist(Ai[None], Bi[None], blo[:, None], bhi[:, None]) - Ri[None]
+            ties |= bool((np.abs(d_box) < 1e-5).any())
+            if (d_box <= 0).any():
+                env = kk
+                break
+        ks = np.arange(k0, kb + 1)
+        d_m = _box_dist(A[ks][None], B[ks][None], blo[:, None, None], bhi[:, None, None])  # (V, S, K)
+        d_m = d_m - (R[ks] + h[ks][:, None] + PAD + RASTER_EPS + SEP_ROBOT.separation_m)[None]
+        ties |= bool((np.abs(d_m) < 1e-5).any())
+        hit_s = np.flatnonzero((d_m <= 0).any(axis=(0, 2)))
+        margin = int(ks[hit_s[0]]) if hit_s.size else None
+        if ties:
+            continue
+        first = min(x for x in (env, margin, 10**9) if x is not None)
+        first = None if first == 10**9 else first
+        t = 0.1 * scenes
+        mon.reset()
+        assert mon.update_points(0, pts, np.eye(4), t, q)
+        res = mon.check(q, qd, t)
+        err = f"scene {scenes}: window {res.window} vs {(k0, kb)}, hit {res.first_hit_sample} vs {env} / {margin}"
+        assert res.window == (k0, kb), err
+        assert res.first_hit_sample == first, err
+        assert res.stop == (first is not None), err
+        if first is not None:
+            assert res.hit_capsule in vol.names, err
+        outcomes["clear" if first is None else "envelope" if first == env else "margin"] += 1
+        scenes += 1
+    assert min(outcomes.values()) >= 2, outcomes

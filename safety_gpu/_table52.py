@@ -201,6 +201,20 @@ def _lin_path(tool: str, start: tuple, end: tuple, q_seed: tuple, step: float) -
     return path
 
 
+_SWEEPS: dict[tuple, TrajectorySweep] = {}
+
+
+def _sweep(cfg: Table52Config, volume: RobotVolume, q_path: np.ndarray) -> TrajectorySweep:
+    """The trajectory sweep, built once per (tool, device, grid, path, tolerances) in a process (last two kept)."""
+    grid = cfg.grid()
+    key = (cfg.tool, str(volume.device), grid, q_path.tobytes(), cfg.sweep_tol_m, cfg.path_tolerance_m)
+    if key not in _SWEEPS:
+        while len(_SWEEPS) >= 2:
+            _SWEEPS.pop(next(iter(_SWEEPS)))
+        _SWEEPS[key] = TrajectorySweep(grid, volume, q_path, cfg.sweep_tol_m, cfg.path_tolerance_m)
+    return _SWEEPS[key]
+
+
 class Experiment:
     """The built experiment: robot, path (IK once), sweep (once), cameras, obstacle, monitor."""
 
@@ -211,11 +225,12 @@ class Experiment:
         self.volume = RobotVolume(self.model, self.device)
         if cfg.trajectory == "lin":
             self.q_path = _lin_path(cfg.tool, tuple(cfg.start_xyz), tuple(cfg.end_xyz), tuple(cfg.q_seed),
-                                    float(cfg.path_step_m))  # fmt: skip
+                                    float(cfg.path_step_m)).copy()  # fmt: skip
         else:
             self.q_path = np.linspace(cfg.q_seed, cfg.q_end, 200)
         self.grid = cfg.grid()
-        self.sweep = TrajectorySweep(self.grid, self.volume, self.q_path, cfg.sweep_tol_m, cfg.path_tolerance_m)
+        self.sweep = _sweep(cfg, self.volume, self.q_path)
+        self.volume = self.sweep.volume
         self.path = PathSampler(self.q_path, self.sweep.s)
         self.obstacle = [Box.from_bounds(cfg.obstacle_lo, cfg.obstacle_hi)]
         self.scene = Scene(self.obstacle, device=self.device)

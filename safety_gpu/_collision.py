@@ -12,8 +12,8 @@ One thread per occupancy word (the OR of all sensors' bitmaps). For each occupie
 * **margin** (``protect="robot"``) — the window is the braking envelope ``[k_cur, k_b)``, and a voxel whose
   point box lies within the spatial margin ``S_d`` (+ the human term) of any capsule at any envelope sample
   ``k`` (radius + path pad + ``max(L_{k−1}, L_k)/2``, which covers every configuration between samples) is a
-  hit too. Capsules too far from the voxel at the current ``q`` (beyond margin + the envelope's lever-arm
-  travel) are skipped;
+  hit too. A capsule is tested only where the voxel meets its envelope box (the box around that capsule at
+  every envelope sample, grown the same way, plus the margin): the cull drops nothing the test would find;
 * **separation** — a lower bound of the voxel's distance to the robot's capsules at the current ``q``
   (centre distance − radius − half diagonal), minimum by ``atomic_min``.
 
@@ -32,7 +32,7 @@ from cfw_learn import warp_module
 from ._camera import finite_scalar
 from ._geometry import RASTER_EPS, WorldCapsules, point_segment_dist2, segment_box_dist2
 from ._grid import Occupancy
-from ._swept import F_DEV, F_MARGIN, F_SIGCUR, I_KCUR, I_KEND, KEY_CAPS, NO_INDEX, TrajectorySweep
+from ._swept import F_MARGIN, I_KCUR, I_KEND, KEY_CAPS, NO_INDEX, TrajectorySweep
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
@@ -167,6 +167,43 @@ def _first_margin(
 
 
 @wp.kernel
+def _envelope_aabb_kernel(
+    # Model:
+    n_samples: int,
+    sample_a: wp.array(dtype=wp.vec3),
+    sample_b: wp.array(dtype=wp.vec3),
+    sample_r: wp.array(dtype=float),
+    seg_travel: wp.array(dtype=float),
+    n_caps: int,
+    # Data in:
+    istate_in: wp.array(dtype=wp.int32),
+    # Data out:
+    env_lo_out: wp.array(dtype=wp.vec3),
+    env_hi_out: wp.array(dtype=wp.vec3),
+):
+    # Per capsule: the box around its sample capsules at every envelope sample, each grown by its radius and
+    # half the adjacent segments' travel (what the margin test inflates by, before the margin itself).
+    c = wp.tid()
+    k0 = istate_in[I_KCUR]
+    kb = wp.min(istate_in[I_KEND], n_samples - 1)
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    for k in range(k0, kb + 1):
+        l_prev = wp.float32(0.0)
+        l_next = wp.float32(0.0)
+        if k > 0:
+            l_prev = seg_travel[k - 1]
+        if k < n_samples - 1:
+            l_next = seg_travel[k]
+        i = k * n_caps + c
+        r = wp.vec3(sample_r[i] + 0.5 * wp.max(l_prev, l_next))
+        lo = wp.min(lo, wp.min(sample_a[i], sample_b[i]) - r)
+        hi = wp.max(hi, wp.max(sample_a[i], sample_b[i]) + r)
+    env_lo_out[c] = lo
+    env_hi_out[c] = hi
+
+
+@wp.kernel
 def _collision_kernel(
     # Model:
     head: wp.array(dtype=wp.int32),
@@ -183,7 +220,8 @@ def _collision_kernel(
     sample_b: wp.array(dtype=wp.vec3),
     sample_r: wp.array(dtype=float),
     seg_travel: wp.array(dtype=float),
-    sigma: wp.array(dtype=float),
+    env_lo: wp.array(dtype=wp.vec3),
+    env_hi: wp.array(dtype=wp.vec3),
     narrow: int,
     robot: int,
     pad: float,
@@ -218,12 +256,8 @@ def _collision_kernel(
     hdiag = half * 1.7320508
     lo = cap_lo_in[0] - wp.vec3(ssm_reach + hdiag)
     hi = cap_hi_in[0] + wp.vec3(ssm_reach + hdiag)
-    # Margin test (robot): how far any capsule can get from its current place within the envelope (lever arms).
-    margin = fstate_in[F_MARGIN]
-    sig = fstate_in[F_SIGCUR]
-    travel = wp.max(sigma[kb] - sig, sig - sigma[k0]) + fstate_in[F_DEV] + pad
-    extra = pad + RASTER_EPS + margin
-    reach = margin + travel + pad + RASTER_EPS
+    # Margin test (robot): a capsule is tested only where the voxel meets its envelope box grown by the margin.
+    extra = pad + RASTER_EPS + fstate_in[F_MARGIN]
     n_vox = dims[0] * dims[1] * dims[2]
     for bit in range(32):
         if (word >> wp.uint32(bit)) & wp.uint32(1) != wp.uint32(0):
@@ -266,18 +300,16 @@ def _collision_kernel(
                 if robot != 0:
                     blo2 = bc - bh
                     bhi2 = bc + bh
-                    near = blo2[0] <= cap_hi_in[0][0] + reach and bhi2[0] >= cap_lo_in[0][0] - reach
-                    near = near and blo2[1] <= cap_hi_in[0][1] + reach and bhi2[1] >= cap_lo_in[0][1] - reach
-                    near = near and blo2[2] <= cap_hi_in[0][2] + reach and bhi2[2] >= cap_lo_in[0][2] - reach
-                    if near:
-                        hl = wp.length(bh)
-                        for ci in range(n_caps):
-                            d_now = wp.sqrt(point_segment_dist2(bc, cap_a_in[ci], cap_b_in[ci])) - hl - cap_r_in[ci]
-                            if d_now <= reach:
-                                k_to = wp.min(kb, best_dyn // KEY_CAPS)
-                                e = _first_margin(k0, k_to, n_samples, bc, bh, ci, n_caps, sample_a, sample_b,
-                                                  sample_r, seg_travel, extra)  # fmt: skip
-                                best_dyn = wp.min(best_dyn, e)
+                    for ci in range(n_caps):
+                        lo_c = env_lo[ci] - wp.vec3(extra)
+                        hi_c = env_hi[ci] + wp.vec3(extra)
+                        near = blo2[0] <= hi_c[0] and bhi2[0] >= lo_c[0] and blo2[1] <= hi_c[1]
+                        near = near and bhi2[1] >= lo_c[1] and blo2[2] <= hi_c[2] and bhi2[2] >= lo_c[2]
+                        if near:
+                            k_to = wp.min(kb, best_dyn // KEY_CAPS)
+                            e = _first_margin(k0, k_to, n_samples, bc, bh, ci, n_caps, sample_a, sample_b, sample_r,
+                                              seg_travel, extra)  # fmt: skip
+                            best_dyn = wp.min(best_dyn, e)
                 if best_static < NO_INDEX:
                     wp.atomic_min(hits_out, H_STATIC, best_static)
                 if best_dyn < NO_INDEX:
@@ -307,6 +339,8 @@ class CollisionBuffers:
         self.hit_bits = wp.zeros(n_words, dtype=wp.uint32, device=device)
         self._init_hits = wp.array(np.array([NO_INDEX, NO_INDEX, 0, 0], np.int32), dtype=wp.int32, device=device)
         self._init_dist = wp.array(np.array([_FAR], np.float32), dtype=float, device=device)
+        self.env_lo = wp.zeros(KEY_CAPS, dtype=wp.vec3, device=device)
+        self.env_hi = wp.zeros(KEY_CAPS, dtype=wp.vec3, device=device)
 
     def reset(self, hit_bits: bool = False) -> None:
         """Initialize for a new check (capturable: device-to-device copies and a memset)."""
@@ -358,13 +392,17 @@ def check_collision(
     out.reset(record_hits)
     origin, voxel, dims = sweep.grid.wp_params()
     sc = sweep.sample_capsules
+    if robot:
+        wp.launch(_envelope_aabb_kernel, dim=capsules.n_caps,
+                  inputs=[sweep.n_samples, sc.a, sc.b, sc.r, sweep.seg_travel_dev, capsules.n_caps, istate],
+                  outputs=[out.env_lo, out.env_hi], device=d)  # fmt: skip
     wp.launch(
         _collision_kernel,
         dim=sweep.grid.n_words,
         inputs=[sweep.head, sweep.runs, sweep.n_samples, origin, voxel, dims, sweep.inst_a, sweep.inst_b, sweep.inst_r,
-                sweep.seg_begin_dev, sc.a, sc.b, sc.r, sweep.seg_travel_dev, sweep.sigma_dev, int(narrow), int(robot),
-                float(pad), occ.bits, occ.extent, istate, fstate, capsules.a, capsules.b, capsules.r, capsules.lo,
-                capsules.hi, capsules.n_caps, float(ssm_reach), int(record_hits)],
+                sweep.seg_begin_dev, sc.a, sc.b, sc.r, sweep.seg_travel_dev, out.env_lo, out.env_hi, int(narrow),
+                int(robot), float(pad), occ.bits, occ.extent, istate, fstate, capsules.a, capsules.b, capsules.r,
+                capsules.lo, capsules.hi, capsules.n_caps, float(ssm_reach), int(record_hits)],
         outputs=[out.hits, out.min_dist, out.hit_bits],
         device=d,
     )  # fmt: skip

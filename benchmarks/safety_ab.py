@@ -93,6 +93,9 @@ def main(argv=None) -> int:
                      "block_p50_ms": [float(np.percentile(bk, 50)) for bk in blocks],
                      "decision": str(cycles[name].last.reason)}  # fmt: skip
     out["ratio_new_over_old"] = {k: out["new"][k] / out["old"][k] for k in ("p50_ms", "p99_ms", "mean_ms")}
+    # Paired by block (each pair ran back to back): robust to load that changes between blocks.
+    pairs = [n / o for n, o in zip(out["new"]["block_p50_ms"], out["old"]["block_p50_ms"], strict=True)]
+    out["ratio_new_over_old"]["block_p50_median"] = float(np.median(pairs))
     print(json.dumps(out, indent=2))
     if a.json:
         a.json.write_text(json.dumps(out, indent=2) + "\n")

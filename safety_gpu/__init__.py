@@ -43,7 +43,17 @@ from ._scenario import (
     tcp_speed_limit,
 )
 from ._sensors import Box, BoxSet, DepthCamera, render_depth
-from ._study import KINDS, PATHS, Person, StudyConfig, approach_zones, person_grid, run_study, study_path
+from ._study import (
+    KINDS,
+    PATHS,
+    Person,
+    StudyConfig,
+    approach_zones,
+    person_grid,
+    run_study,
+    study_path,
+    summarize_study,
+)
 from ._swept import SeparationParams, TrajectorySweep, separation_distance
 from ._table52 import Experiment, Table52Config, reproduce_table52
 
@@ -101,6 +111,7 @@ __all__ = [
     "solve_ik",
     "study_path",
     "subvoxel_box",
+    "summarize_study",
     "sweep_bits",
     "sweep_instances",
     "tcp_speed_limit",

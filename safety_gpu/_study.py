@@ -122,6 +122,7 @@ class StudyConfig(Config):
 
     Attributes:
         runs: Seeded runs of the default variant (kinds in turn).
+        first_run: Index of the first run (a study split into chunks: ``first_run=0, 300, 600, …``).
         tcp_runs: Of the static runs, how many are repeated with ``protect="tcp"`` (the thesis' window).
         no_zone_runs: Of the person runs, how many are repeated with the robot ignoring the SSM zones.
         kinds: Which kinds of run (``tool``, ``elbow``, ``forearm``, ``person``).
@@ -148,6 +149,7 @@ class StudyConfig(Config):
     """
 
     runs: int = 1000
+    first_run: int = 0
     tcp_runs: int = 120
     no_zone_runs: int = 60
     kinds: tuple[str, ...] = KINDS
@@ -180,6 +182,7 @@ class StudyConfig(Config):
         """Check ranges (names the field and value)."""
         super().validate()
         check(1 <= self.runs <= 100_000, "runs", self.runs, "an integer in [1, 100000]")
+        check(0 <= self.first_run <= 10**9, "first_run", self.first_run, "an integer >= 0")
         check(0 <= self.tcp_runs <= self.runs, "tcp_runs", self.tcp_runs, "an integer in [0, runs]")
         check(0 <= self.no_zone_runs <= self.runs, "no_zone_runs", self.no_zone_runs, "an integer in [0, runs]")
         check(len(self.kinds) >= 1 and set(self.kinds) <= set(KINDS), "kinds", self.kinds, f"a subset of {KINDS}")
@@ -357,9 +360,10 @@ def run_study(cfg: StudyConfig, device="cpu", progress: Callable | None = None) 
     dev = resolve_device(device)
     volume = RobotVolume(load_kr10("drill"), dev)
     rigs: dict[tuple[str, bool], _Rig] = {}
-    jobs = [(i, "robot") for i in range(eff.runs)]
-    static_ids = [i for i in range(eff.runs) if eff.kinds[i % len(eff.kinds)] != "person"]
-    person_ids = [i for i in range(eff.runs) if eff.kinds[i % len(eff.kinds)] == "person"]
+    ids = range(eff.first_run, eff.first_run + eff.runs)
+    jobs = [(i, "robot") for i in ids]
+    static_ids = [i for i in ids if eff.kinds[i % len(eff.kinds)] != "person"]
+    person_ids = [i for i in ids if eff.kinds[i % len(eff.kinds)] == "person"]
     jobs += [(i, "tcp") for i in static_ids[: eff.tcp_runs]] + [(i, "no_zones") for i in person_ids[: eff.no_zone_runs]]
     records = []
     for i, variant in progress(jobs) if progress else jobs:
@@ -407,10 +411,10 @@ def run_study(cfg: StudyConfig, device="cpu", progress: Callable | None = None) 
             "t_first_slowdown_s": rec.t_first_slowdown_s, "stop_duration_s": rec.stop_duration_s,
             "checks": rec.n_checks, "frames": rec.n_frames, "separation_cm": 100 * margin, "skipped": False,
         })  # fmt: skip
-    return {"records": records, "summary": summarize(records, 100 * eff.separation_m), "config": eff.to_dict()}
+    return {"records": records, "summary": summarize_study(records, 100 * eff.separation_m), "config": eff.to_dict()}
 
 
-def summarize(records: list[dict], sd_cm: float) -> dict:
+def summarize_study(records: list[dict], sd_cm: float) -> dict:
     """Per (variant, kind): runs, stops, min / mean distance at rest, runs below ``S_d``.
 
     Also the mean tcp speed when the stop was decided and in how many runs the zones slowed the robot first.

@@ -78,7 +78,7 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                    help="CI size: 16 runs + 6 tcp runs + 2 without zones")  # fmt: skip
 
 
-def _plot_study(res: dict, sd_cm: float, path: Path) -> Path:
+def plot_study(res: dict, sd_cm: float, path: Path) -> Path:
     from matplotlib.figure import Figure
 
     recs = [r for r in res["records"] if not r["skipped"]]
@@ -102,6 +102,18 @@ def _plot_study(res: dict, sd_cm: float, path: Path) -> Path:
     return path
 
 
+def summary_text(summary: dict) -> str:
+    """The study's summary as a table (per variant and kind)."""
+    lines = [f"{'variant/kind':18} {'runs':>5} {'stops':>5} {'< S_d':>5} {'min cm':>7} {'mean cm':>8} "
+             f"{'v@stop m/s':>10} {'slowed first':>12}"]  # fmt: skip
+    for key, e in sorted(summary.items()):
+        v = e["mean_v_at_stop_decision_mps"]
+        v = "-" if v is None else format(v, ".3f")
+        lines.append(f"{key:18} {e['runs']:5d} {e['detected']:5d} {e['below_sd']:5d} {e['min_cm']:7.2f} "
+                     f"{e['mean_cm']:8.2f} {v:>10} {e['slowed_first']:12d}")  # fmt: skip
+    return "\n".join(lines)
+
+
 @command("safety scenarios", "seeded scenario study: tool / elbow / forearm / walking person, speeds 1-3x, ramps",
          StudyConfig, add_arguments=_scenario_args)  # fmt: skip
 def scenarios(cfg: StudyConfig, ctx: RunContext) -> dict:
@@ -109,15 +121,8 @@ def scenarios(cfg: StudyConfig, ctx: RunContext) -> dict:
     res = run_study(cfg, ctx.device, progress=_progress(ctx, "scenario runs"))
     atomic_write_json(ctx.path("scenarios.json"), res)
     sd_cm = 100 * cfg.separation_m
-    _plot_study(res, sd_cm, ctx.path("scenarios.png"))
-    lines = [f"{'variant/kind':18} {'runs':>5} {'stops':>5} {'< S_d':>5} {'min cm':>7} {'mean cm':>8} "
-             f"{'v@stop m/s':>10} {'slowed first':>12}"]  # fmt: skip
-    for key, e in sorted(res["summary"].items()):
-        v = e["mean_v_at_stop_decision_mps"]
-        v = "-" if v is None else format(v, ".3f")
-        lines.append(f"{key:18} {e['runs']:5d} {e['detected']:5d} {e['below_sd']:5d} {e['min_cm']:7.2f} "
-                     f"{e['mean_cm']:8.2f} {v:>10} {e['slowed_first']:12d}")  # fmt: skip
-    text = "\n".join(lines)
+    plot_study(res, sd_cm, ctx.path("scenarios.png"))
+    text = summary_text(res["summary"])
     atomic_write_text(ctx.path("scenarios.txt"), text + "\n")
     _say(ctx, text)
     robot = [e for k, e in res["summary"].items() if k.startswith("robot/")]

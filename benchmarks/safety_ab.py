@@ -85,7 +85,8 @@ def main(argv=None) -> int:
     for b in range(a.blocks):
         for name in ("old", "new") if b % 2 == 0 else ("new", "old"):
             samples[name].append(cycles[name].run(a.cycles))
-    out = {"device": a.device, "blocks": a.blocks, "cycles_per_block": a.cycles, "cpu": _cpu()}
+    cpu = sys.modules["safety_gpu_new._bench"]._cpu_name()
+    out = {"device": a.device, "blocks": a.blocks, "cycles_per_block": a.cycles, "cpu": cpu}
     for name, blocks in samples.items():
         x = np.concatenate(blocks)
         out[name] = {"p50_ms": float(np.percentile(x, 50)), "p99_ms": float(np.percentile(x, 99)),
@@ -100,16 +101,6 @@ def main(argv=None) -> int:
     if a.json:
         a.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0
-
-
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo").read().splitlines():  # noqa: SIM115
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "?"
 
 
 if __name__ == "__main__":

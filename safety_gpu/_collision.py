@@ -137,6 +137,18 @@ def _first_exact(
 
 
 @wp.func
+def _half_travel(seg_travel: wp.array(dtype=float), k: int, n_samples: int) -> float:
+    # Every configuration between samples k and k±1 is within half that segment's lever-arm travel of one of them.
+    l_prev = wp.float32(0.0)
+    l_next = wp.float32(0.0)
+    if k > 0:
+        l_prev = seg_travel[k - 1]
+    if k < n_samples - 1:
+        l_next = seg_travel[k]
+    return 0.5 * wp.max(l_prev, l_next)
+
+
+@wp.func
 def _first_margin(
     k0: int,
     k_to: int,
@@ -152,16 +164,12 @@ def _first_margin(
     extra: float,
 ) -> int:
     # The first envelope sample at which capsule ``cap`` (+ half the adjacent segments' travel) is within the
-    # margin of the box; every configuration between samples k and k+1 is within L_k/2 of one of them.
+    # margin of the box.
     for k in range(k0, k_to + 1):
-        l_prev = wp.float32(0.0)
-        l_next = wp.float32(0.0)
-        if k > 0:
-            l_prev = seg_travel[k - 1]
-        if k < n_samples - 1:
-            l_next = seg_travel[k]
         i = k * n_caps + cap
-        if _box_hits_capsule(c, h, sample_a[i], sample_b[i], sample_r[i] + 0.5 * wp.max(l_prev, l_next) + extra):
+        if _box_hits_capsule(
+            c, h, sample_a[i], sample_b[i], sample_r[i] + _half_travel(seg_travel, k, n_samples) + extra
+        ):
             return k * KEY_CAPS + cap
     return NO_INDEX
 
@@ -189,14 +197,8 @@ def _envelope_aabb_kernel(
     lo = wp.vec3(1.0e30)
     hi = wp.vec3(-1.0e30)
     for k in range(k0, kb + 1):
-        l_prev = wp.float32(0.0)
-        l_next = wp.float32(0.0)
-        if k > 0:
-            l_prev = seg_travel[k - 1]
-        if k < n_samples - 1:
-            l_next = seg_travel[k]
         i = k * n_caps + c
-        r = wp.vec3(sample_r[i] + 0.5 * wp.max(l_prev, l_next))
+        r = wp.vec3(sample_r[i] + _half_travel(seg_travel, k, n_samples))
         lo = wp.min(lo, wp.min(sample_a[i], sample_b[i]) - r)
         hi = wp.max(hi, wp.max(sample_a[i], sample_b[i]) + r)
     env_lo_out[c] = lo

@@ -32,7 +32,7 @@ from cfw_learn import warp_module
 from ._camera import finite_scalar
 from ._geometry import RASTER_EPS, WorldCapsules, point_segment_dist2, segment_box_dist2
 from ._grid import Occupancy
-from ._swept import F_MARGIN, I_KCUR, I_KEND, KEY_CAPS, NO_INDEX, TrajectorySweep
+from ._swept import F_MARGIN, I_KCUR, I_KEND, KEY_CAPS, N_FSTATE, NO_INDEX, TrajectorySweep
 
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
@@ -341,6 +341,7 @@ class CollisionBuffers:
         self.hit_bits = wp.zeros(n_words, dtype=wp.uint32, device=device)
         self._init_hits = wp.array(np.array([NO_INDEX, NO_INDEX, 0, 0], np.int32), dtype=wp.int32, device=device)
         self._init_dist = wp.array(np.array([_FAR], np.float32), dtype=float, device=device)
+        self.no_margin = wp.zeros(N_FSTATE, dtype=float, device=device)  # for calls without a window state
         self.env_lo = wp.zeros(KEY_CAPS, dtype=wp.vec3, device=device)
         self.env_hi = wp.zeros(KEY_CAPS, dtype=wp.vec3, device=device)
 
@@ -356,13 +357,13 @@ def check_collision(
     sweep: TrajectorySweep,
     occ: Occupancy,
     istate: wp.array,
-    fstate: wp.array,
     capsules: WorldCapsules,
     out: CollisionBuffers,
     ssm_reach: float = 0.0,
     record_hits: bool = False,
     narrow: bool = True,
-    robot: bool = True,
+    fstate: wp.array | None = None,
+    robot: bool | None = None,
     pad: float | None = None,
 ) -> None:
     """Launch the collision + separation check (no host synchronization; results stay in ``out``).
@@ -371,20 +372,26 @@ def check_collision(
         sweep: The trajectory sweep (run lists, sample capsules).
         occ: World occupancy (all sensors are OR-ed).
         istate: The window state of :mod:`._swept` (``k_cur``, ``k_end`` set by the window kernels).
-        fstate: The float state (spatial margin, deviation, ``σ_cur``).
         capsules: Capsules at the current ``q`` (row 0 is used).
         out: Result buffers (reset here).
         ssm_reach: Outermost SSM zone radius (m); 0 skips the separation distance.
         record_hits: Also mark the colliding voxels in ``out.hit_bits``.
         narrow: Refine candidates with the exact capsule test against the voxels' sub-voxel boxes.
-        robot: ``protect="robot"``: the window is the braking envelope and the margin test runs.
+        fstate: The window's float state (its spatial margin); needed for the margin test.
+        robot: ``protect="robot"``: the window is the braking envelope and the margin test runs (default:
+            when ``fstate`` is given).
         pad: How far the robot may be from its path (m; default the sweep's ``path_tolerance``).
 
     Raises:
-        ValueError: Mismatched grids/devices or a bad ``ssm_reach``/``pad``.
+        ValueError: Mismatched grids/devices, a bad ``ssm_reach``/``pad``, or ``robot`` without ``fstate``.
     """
     if occ.grid != sweep.grid:
         raise ValueError("occupancy and sweep must use the same VoxelGrid")
+    robot = fstate is not None if robot is None else bool(robot)
+    if robot and fstate is None:
+        raise ValueError("the margin test (robot=True) needs the window's fstate")
+    if fstate is None:
+        fstate = out.no_margin
     if not 0 <= finite_scalar(ssm_reach, "ssm_reach", "a distance in [0, 10] m") <= 10:
         raise ValueError(f"ssm_reach = {ssm_reach!r}: expected a distance in [0, 10] m")
     pad = sweep.path_tolerance if pad is None else pad

@@ -580,8 +580,8 @@ class SafetyMonitor:
         launch_window(sw, sep, self.q_dev, self.qd_dev, jac, frames, c, self.aux, self.istate, self.fstate,
                       cfg.reverse_speed_mps, cfg.reverse_distance_m)  # fmt: skip
         reach = cfg.ssm.reach_m if cfg.ssm_enabled else 0.0
-        check_collision(sw, self.occ, self.istate, self.fstate, c, self.coll, reach, self.record_hits,
-                        cfg.narrow_phase, sep.protect == "robot", float(self.max_deviation))  # fmt: skip
+        check_collision(sw, self.occ, self.istate, c, self.coll, reach, self.record_hits, cfg.narrow_phase,
+                        self.fstate, sep.protect == "robot", float(self.max_deviation))  # fmt: skip
         g = self.grid
         wp.launch(
             _finalize_kernel,

@@ -56,10 +56,7 @@ class Table52Reproduction(Config):
 
     Attributes:
         repetitions: Seeded runs per speed factor (for each noisy variant).
-        detect_cycle_s: Detection cycle range (s).
-        robot_reaction_s: Decision-to-robot delay range (s).
-        brake_ramp_s: Nominal stop duration (s).
-        brake_spread: Relative σ of the stop duration.
+        timing: The cell's safety-loop timing and noise (defaults: the thesis' cell, module docstring).
         camera_noise_m: Depth noise σ (m).
         camera_width: Image width of the noisy runs (px).
         camera_height: Image height of the noisy runs (px).
@@ -68,10 +65,10 @@ class Table52Reproduction(Config):
     """
 
     repetitions: int = 20
-    detect_cycle_s: tuple[float, float] = THESIS_DETECT_CYCLE_S
-    robot_reaction_s: tuple[float, float] = (0.004, 0.008)
-    brake_ramp_s: float = 0.3
-    brake_spread: float = 0.10
+    timing: CellTiming = dataclasses.field(
+        default_factory=lambda: CellTiming(detect_cycle_s=THESIS_DETECT_CYCLE_S, detect_latency="cycle",
+                                           robot_reaction_s=(0.004, 0.008), brake_ramp_s=0.3, brake_spread=0.10)
+    )  # fmt: skip
     camera_noise_m: float = 0.002
     camera_width: int = 160
     camera_height: int = 120
@@ -79,16 +76,9 @@ class Table52Reproduction(Config):
     quick: bool = False
 
     def validate(self) -> None:
-        """Check ranges (the timing itself is validated by :class:`safety_gpu.CellTiming`)."""
+        """Check ranges (the timing is validated by :class:`safety_gpu.CellTiming`, a nested config)."""
         super().validate()
         check(1 <= self.repetitions <= 1000, "repetitions", self.repetitions, "an integer in [1, 1000]")
-        self.timing().validate()
-
-    def timing(self) -> CellTiming:
-        """The cell's safety-loop timing and noise."""
-        return CellTiming(detect_cycle_s=tuple(self.detect_cycle_s), detect_latency="cycle",
-                          robot_reaction_s=tuple(self.robot_reaction_s), brake_ramp_s=self.brake_ramp_s,
-                          brake_spread=self.brake_spread)  # fmt: skip
 
 
 CONFIG = Table52Reproduction
@@ -170,7 +160,7 @@ def run(cfg: Table52Reproduction, ctx) -> Result:
     quick = {"speed_scales": (THESIS_SCALES[0], THESIS_SCALES[-1]), "camera_width": 96, "camera_height": 72}
     quick = quick if cfg.quick else {}
     reps = 2 if cfg.quick else cfg.repetitions
-    noisy = {"timing": cfg.timing(), "repetitions": reps, "camera_noise_m": cfg.camera_noise_m, "seed": cfg.seed,
+    noisy = {"timing": cfg.timing, "repetitions": reps, "camera_noise_m": cfg.camera_noise_m, "seed": cfg.seed,
              "camera_width": cfg.camera_width, "camera_height": cfg.camera_height, **quick}  # fmt: skip
     configs = {
         "deterministic": thesis_config(**{k: v for k, v in quick.items()}),

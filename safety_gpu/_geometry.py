@@ -13,16 +13,36 @@ All device geometry is ``float32`` in the robot base frame (= world frame of the
 """
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 
-RASTER_EPS = 1.0e-5
-"""Metres added to every capsule radius before a voxel test, so float32 rounding can only add voxels."""
+RASTER_EPS = 5.0e-5
+"""Metres added to every capsule radius before a voxel test, so float32 rounding can only add voxels.
+
+It is the budget of :func:`float32_error_bound`: grids and sensor poses whose rounding could exceed it are
+rejected (:class:`~safety_gpu.VoxelGrid`, the voxelizers)."""
+
+U32 = 2.0**-24
+"""Unit roundoff of float32."""
+
+
+def float32_error_bound(extent_m: float, translation_m: float = 0.0) -> float:
+    """Worst-case float32 rounding (m) of a sensed point's position relative to its voxel's sub-voxel box.
+
+    Standard error analysis of the device arithmetic, with ``u = 2⁻²⁴``, ``M`` = the largest absolute corner
+    coordinate of the grid and ``t`` = the sensor pose's translation (points that land in the grid have
+    ``|p| ≤ √3 M + t``): the transform ``x = R p + t`` (three products, three sums) errs by at most
+    ``4u(|p|₁ + t) ≤ 4u(3M + 2.74 t)``; the voxel coordinate ``(x − o)/s`` by ``2u·2M``; the kernel's box
+    ``o + (i + e/8)·s`` by ``4uM``. Sum: ``u(20 M + 11 t)``. A 2 km grid origin gives 2.4 mm (measured:
+    0.21 mm); the KR10 cell (``M`` = 2 m) with a camera 3 m away, 4.4 µm.
+    """
+    return U32 * (20.0 * float(extent_m) + 11.0 * float(translation_m))
+
 
 _BIG = 1.0e30
 
@@ -208,14 +228,14 @@ def _capsule_box_distance_kernel(
 def _as_f32(x, name: str, shape_tail: tuple[int, ...]) -> np.ndarray:
     try:
         a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not a numeric array
         raise ValueError(f"{name} must be a numeric array with trailing shape {shape_tail}, got {x!r:.60}") from None
     if a.ndim == len(shape_tail):
         a = a[None]
     if a.ndim != len(shape_tail) + 1 or a.shape[1:] != shape_tail:
         raise ValueError(f"{name} must have shape (N, {', '.join(map(str, shape_tail))}), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} must be finite")
+    if not np.isfinite(a).all() or (np.abs(a) > 1e30).any():
+        raise ValueError(f"{name} must be finite (and within float32 range)")
     return a.astype(np.float32)
 
 
@@ -241,8 +261,15 @@ def capsule_box_distance(
         ValueError: Wrong shapes, non-finite values or negative sizes.
     """
     dev = resolve_device(device)
+    warp_module()  # Warp is initialized (quietly) at first use, never at import
     a, b = _as_f32(cap_a, "cap_a", (3,)), _as_f32(cap_b, "cap_b", (3,))
-    r = np.atleast_1d(np.asarray(cap_r, dtype=np.float64)).astype(np.float32)
+    try:
+        r = np.atleast_1d(np.asarray(cap_r, dtype=np.float64))
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not radii
+        raise ValueError(f"cap_r must be a numeric array (K,), got {type(cap_r).__name__}") from None
+    if (np.abs(r) > 1e30).any():
+        raise ValueError("cap_r must be within float32 range")
+    r = r.astype(np.float32)
     if a.shape != b.shape or r.shape != (a.shape[0],):
         raise ValueError(
             f"cap_a, cap_b, cap_r must have shapes (K, 3), (K, 3), (K,); got {a.shape}, {b.shape}, {r.shape}"

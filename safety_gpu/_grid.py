@@ -21,13 +21,13 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+import warp as wp
 
 from cfw_learn import Device, resolve_device, warp_module
 
-from ._camera import Intrinsics, check_pose
-from ._geometry import WorldCapsules, point_segment_dist2
+from ._camera import Intrinsics, check_pose, finite_scalar
+from ._geometry import RASTER_EPS, WorldCapsules, float32_error_bound, point_segment_dist2
 
-wp = warp_module()
 wp.set_module_options({"enable_backward": False})  # no autodiff here: the adjoints would only slow compiles
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,8 @@ C_VOXELIZED, C_NONFINITE, C_OUT_OF_GRID, C_SELF, C_NO_RETURN, C_OUT_OF_RANGE = r
 N_SLOTS = 64
 """Counter slots per counter (thread ``i`` adds to slot ``i % N_SLOTS``); the host sums them."""
 MAX_VOXELS = 1 << 30
+MAX_GRID_EXTENT_M = 0.5 * RASTER_EPS / (20.0 * 2.0**-24)
+"""The farthest a grid corner may lie from the base frame (m): :func:`float32_error_bound` ≤ RASTER_EPS/2."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,10 @@ class VoxelGrid:
         origin: Minimum corner ``(x, y, z)`` (m).
         voxel_size: Edge of a cubic voxel (m, > 0).
         dims: ``(nx, ny, nz)`` voxels per axis (each ≥ 1, product ≤ 2³⁰).
+
+    The kernels compute in float32 in the base frame, so the grid must lie close enough to the base that
+    rounding stays within half the :data:`~safety_gpu.RASTER_EPS` margin (:func:`float32_error_bound`):
+    every corner within :data:`MAX_GRID_EXTENT_M` (≈ 21 m) of the base frame; a grid beyond raises.
     """
 
     origin: tuple[float, float, float] = (-1.6, -1.6, -0.2)
@@ -61,21 +67,28 @@ class VoxelGrid:
     dims: tuple[int, int, int] = (160, 160, 110)
 
     def __post_init__(self) -> None:
-        o = np.asarray(self.origin, dtype=np.float64)
+        try:
+            o = np.asarray(self.origin, dtype=np.float64)
+        except Exception:  # noqa: BLE001 - any unconvertible value is a bad origin
+            o = np.full(1, np.nan)
         if o.shape != (3,) or not np.isfinite(o).all():
             raise ValueError(f"grid.origin = {self.origin!r}: expected 3 finite coordinates (m)")
-        s = self.voxel_size
-        if (
-            isinstance(s, bool)
-            or not isinstance(s, int | float | np.number)
-            or not (math.isfinite(s) and 1e-4 <= s <= 1.0)
-        ):
+        s = finite_scalar(self.voxel_size, "grid.voxel_size", "a voxel edge in [0.0001, 1] m")
+        if not 1e-4 <= s <= 1.0:
             raise ValueError(f"grid.voxel_size = {s!r}: expected a voxel edge in [0.0001, 1] m")
         d = tuple(self.dims)
         if len(d) != 3 or any(isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1 for n in d):
             raise ValueError(f"grid.dims = {self.dims!r}: expected 3 integers >= 1")
         if math.prod(int(n) for n in d) > MAX_VOXELS:
             raise ValueError(f"grid.dims = {self.dims!r}: at most {MAX_VOXELS} voxels")
+        upper = o + np.asarray(d, dtype=np.float64) * float(s)
+        extent = float(max(np.abs(o).max(), np.abs(upper).max()))
+        if float32_error_bound(extent) > 0.5 * RASTER_EPS:
+            raise ValueError(
+                f"grid corners reach {extent:.4g} m from the base frame: float32 rounding (up to "
+                f"{float32_error_bound(extent):.2g} m) would exceed half the {RASTER_EPS:g} m sub-voxel margin; "
+                f"keep every corner within {MAX_GRID_EXTENT_M:.1f} m of the base"
+            )
         object.__setattr__(self, "origin", tuple(float(x) for x in o))
         object.__setattr__(self, "voxel_size", float(s))
         object.__setattr__(self, "dims", tuple(int(n) for n in d))
@@ -84,6 +97,11 @@ class VoxelGrid:
     def n_voxels(self) -> int:
         """``nx·ny·nz``."""
         return math.prod(self.dims)
+
+    @property
+    def extent_m(self) -> float:
+        """The largest absolute corner coordinate ``M`` (m) (see :func:`float32_error_bound`)."""
+        return float(max(max(abs(x) for x in self.origin), max(abs(x) for x in self.upper)))
 
     @property
     def n_words(self) -> int:
@@ -141,6 +159,7 @@ class Occupancy:
         self.grid = grid
         self.n_sensors = n_sensors
         self.device = resolve_device(device)
+        warp_module()  # Warp is initialized (quietly) at first use, never at import
         d = self.device.warp
         self.bits = wp.zeros((n_sensors, grid.n_words), dtype=wp.uint32, device=d)
         self.extent = wp.zeros((n_sensors, grid.n_voxels), dtype=wp.uint32, device=d)
@@ -351,14 +370,22 @@ def _self_args(self_capsules: WorldCapsules | None, self_row: int, margin: float
         raise ValueError(f"self_capsules must be WorldCapsules (RobotVolume.world_capsules), got {type(self_capsules)}")
     if isinstance(self_row, bool) or not isinstance(self_row, int) or not 0 <= self_row < self_capsules.rows:
         raise ValueError(f"self_row = {self_row!r}: expected an integer in [0, {self_capsules.rows - 1}]")
-    if not (isinstance(margin, int | float) and math.isfinite(margin) and 0.0 <= margin <= 0.5):
+    margin = finite_scalar(margin, "margin", "a self-removal margin in [0, 0.5] m")
+    if not 0.0 <= margin <= 0.5:
         raise ValueError(f"margin = {margin!r}: expected a self-removal margin in [0, 0.5] m")
     c = self_capsules
     return [c.a, c.b, c.r, c.lo, c.hi, int(self_row), c.n_caps, float(margin)]
 
 
-def _pose32(T, name: str) -> wp.mat44:
-    return wp.mat44(*check_pose(T, name).astype(np.float32).ravel())
+def _pose32(T, name: str, grid: VoxelGrid) -> wp.mat44:
+    T = check_pose(T, name)
+    t = float(np.linalg.norm(T[:3, 3]))
+    if float32_error_bound(grid.extent_m, t) > 0.9 * RASTER_EPS:
+        raise ValueError(
+            f"{name} translation |t| = {t:.4g} m: float32 rounding of its points (up to "
+            f"{float32_error_bound(grid.extent_m, t):.2g} m) would exceed the {RASTER_EPS:g} m sub-voxel margin"
+        )
+    return wp.mat44(*T.astype(np.float32).ravel())
 
 
 def voxelize_points(
@@ -370,8 +397,8 @@ def voxelize_points(
     self_capsules: WorldCapsules | None = None,
     self_row: int = 0,
     margin: float = 0.0,
-) -> None:
-    """Add a point cloud ``(N, 3)`` (sensor frame) to one sensor row of ``occ``.
+) -> int:
+    """Add a point cloud ``(N, 3)`` (sensor frame) to one sensor row of ``occ``; returns ``N``.
 
     NaN/inf points are rejected and counted, points outside the grid counted, the rest set their voxel's
     bit. Call :meth:`Occupancy.clear` first to replace (not accumulate) a sensor's previous frame.
@@ -388,24 +415,35 @@ def voxelize_points(
     Raises:
         ValueError: Bad shapes/dtypes, a non-rigid pose, bad ``sensor``/``self_row``/``margin``.
     """
+    return launch_points(occ, prepare_points(occ, points, T_world_sensor), sensor, self_capsules, self_row, margin)
+
+
+def prepare_points(occ: Occupancy, points, T_world_sensor=None) -> tuple:
+    """Validate a cloud and its pose and put the cloud on ``occ``'s device (no kernel launch)."""
     dev = occ.device.warp
-    s = occ.check_sensor(sensor)
-    T = _pose32(np.eye(4) if T_world_sensor is None else T_world_sensor, "T_world_sensor")
+    T = _pose32(np.eye(4) if T_world_sensor is None else T_world_sensor, "T_world_sensor", occ.grid)
     if isinstance(points, wp.array):
         if points.dtype != wp.vec3 or points.ndim != 1 or str(points.device) != dev:
             raise ValueError(f"points as wp.array must be vec3, 1-D, on {dev}; got {points.dtype}, {points.device}")
-        pts = points
-    else:
-        try:
-            p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points)
-        except (TypeError, ValueError):
-            raise ValueError(f"points must be a numeric (N, 3) array, got {points!r:.60}") from None
-        if p.dtype.kind not in "fiu" or p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"points must be a numeric (N, 3) array, got dtype {p.dtype}, shape {p.shape}")
-        pts = wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev)
-    if pts.shape[0] == 0:
-        return
+        return points, T
+    try:
+        p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points)
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, these are not points
+        raise ValueError(f"points must be a numeric (N, 3) array, got {type(points).__name__}") from None
+    if p.dtype.kind not in "fiu" or p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be a numeric (N, 3) array, got dtype {p.dtype}, shape {p.shape}")
+    return wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev), T
+
+
+def launch_points(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
+                  self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+    """Voxelize a cloud from :func:`prepare_points`; returns its point count."""
+    dev = occ.device.warp
+    s = occ.check_sensor(sensor)
+    pts, T = prepared
     extra = _self_args(self_capsules, self_row, margin, dev)
+    if pts.shape[0] == 0:
+        return 0
     origin, voxel, dims = occ.grid.wp_params()
     wp.launch(
         _points_kernel(self_capsules is not None),
@@ -414,6 +452,7 @@ def voxelize_points(
         outputs=[occ.bits, occ.extent, occ.counters],
         device=dev,
     )
+    return int(pts.shape[0])
 
 
 # -- depth images ---------------------------------------------------------------------------------------
@@ -490,8 +529,8 @@ def depth_array(depth, intrinsics: Intrinsics, device: str) -> wp.array:
         return depth
     try:
         d = np.asarray(depth.detach().cpu().numpy() if hasattr(depth, "detach") else depth)
-    except (TypeError, ValueError):
-        raise ValueError(f"depth must be a numeric (H, W) image, got {depth!r:.60}") from None
+    except Exception:  # noqa: BLE001 - whatever the conversion raises, this is not an image
+        raise ValueError(f"depth must be a numeric (H, W) image, got {type(depth).__name__}") from None
     if d.shape != shape:
         raise ValueError(f"depth must have shape (height, width) = {shape} from the intrinsics, got {d.shape}")
     if d.dtype == np.uint16:
@@ -514,8 +553,8 @@ def voxelize_depth(
     self_capsules: WorldCapsules | None = None,
     self_row: int = 0,
     margin: float = 0.0,
-) -> None:
-    """Back-project a depth image in the kernel and add it to one sensor row of ``occ``.
+) -> int:
+    """Back-project a depth image in the kernel and add it to one sensor row of ``occ``; returns ``H·W``.
 
     Per pixel: ``z = depth·depth_scale``; NaN/inf/negative → rejected, ``0`` → no return,
     outside ``[min_range, max_range]`` → out of range; otherwise ``p_cam`` (see :mod:`._camera`),
@@ -537,24 +576,42 @@ def voxelize_depth(
     Raises:
         ValueError: Bad image, intrinsics, pose, ranges or self-removal arguments.
     """
+    prepared = prepare_depth(occ, depth, intrinsics, T_world_cam, depth_scale, min_range, max_range)
+    return launch_depth(occ, prepared, sensor, self_capsules, self_row, margin)
+
+
+def prepare_depth(occ: Occupancy, depth, intrinsics: Intrinsics, T_world_cam, depth_scale: float = 1.0,
+                  min_range: float = 0.05, max_range: float = 10.0) -> tuple:  # fmt: skip
+    """Validate a depth frame, its pose and ranges and put the image on ``occ``'s device (no kernel launch)."""
     dev = occ.device.warp
-    s = occ.check_sensor(sensor)
     img = depth_array(depth, intrinsics, dev)
-    T = _pose32(T_world_cam, "T_world_cam")
-    for name, v in (("depth_scale", depth_scale), ("min_range", min_range), ("max_range", max_range)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} = {v!r}: expected a finite number >= 0")
+    T = _pose32(T_world_cam, "T_world_cam", occ.grid)
+    depth_scale, min_range, max_range = (
+        finite_scalar(v, name, "a finite number >= 0")
+        for name, v in (("depth_scale", depth_scale), ("min_range", min_range), ("max_range", max_range))
+    )
+    if min(depth_scale, min_range, max_range) < 0:
+        raise ValueError(f"depth_scale, min_range, max_range must be >= 0, got {depth_scale}, {min_range}, {max_range}")
     if depth_scale <= 0 or max_range <= min_range:
         raise ValueError(
             f"need depth_scale > 0 and max_range > min_range, got {depth_scale}, [{min_range}, {max_range}]"
         )
+    return img, wp.vec4(*intrinsics.as_vec4()), T, depth_scale, min_range, max_range
+
+
+def launch_depth(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
+                 self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+    """Voxelize a depth frame from :func:`prepare_depth`; returns its pixel count."""
+    dev = occ.device.warp
+    s = occ.check_sensor(sensor)
+    img, intr, T, depth_scale, min_range, max_range = prepared
     extra = _self_args(self_capsules, self_row, margin, dev)
     origin, voxel, dims = occ.grid.wp_params()
     wp.launch(
         _depth_kernel(img.dtype == wp.uint16, self_capsules is not None),
         dim=img.shape,
-        inputs=[origin, voxel, dims, img, wp.vec4(*intrinsics.as_vec4()), float(depth_scale), float(min_range),
-                float(max_range), T, s, *extra],
+        inputs=[origin, voxel, dims, img, intr, float(depth_scale), float(min_range), float(max_range), T, s, *extra],
         outputs=[occ.bits, occ.extent, occ.counters],
         device=dev,
-    )  # fmt: skip
+    )
+    return int(img.shape[0] * img.shape[1])

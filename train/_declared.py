@@ -62,7 +62,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "safety reproduce": (
         "_cmd_safety",
-        "thesis Table 5.2: stop distance vs speed with the dynamic swept volume (S_d, voxels, sensors)",
+        "thesis Table 5.2, one configuration (S_d, voxels, sensors, timing noise); cfw reproduce table5.2 runs all",
+    ),
+    "safety scenarios": (
+        "_cmd_safety",
+        "seeded scenario study: tool / elbow / forearm / walking person, speeds 1-3x, ramps",
     ),
     "safety bench": (
         "_cmd_safety",

@@ -17,7 +17,8 @@ Rows, all in one process, side by side with their baselines:
   the preprocessed input from the host (H2D + D2H + sync included) and already on the device (goal ≤ 1 ms);
   throughput at batch 256/1024/4096 with the preprocessed
   input already on the device, fp32 / bf16 / fp16, graph and eager (goal ≥ 20 000 images/s).
-- ``sim`` (``--sim``): ``knife_net.sim_throughput(...)``: simulator + renderer images/s.
+- ``sim`` (``--sim``): ``knife_net.stream_throughput(...)``: streamed generator (physics + randomization + render
+  + sensor + preprocessing) images/s.
 
 Without ``--checkpoint`` the model is the default ``ModelConfig`` with random weights (convolutions re-initialized
 fan-in so activations have a trained-like scale instead of vanishing); timing does not depend on the values.
@@ -190,18 +191,9 @@ def bench_cuda(model, pre, ranges, args, frame: np.ndarray, dev) -> list[dict[st
     return rows
 
 
-def bench_sim(args) -> list[dict[str, Any]]:
-    """``knife_net.sim_throughput`` once per ``--sim-workers`` count (default: the CPU's cores on CPU, 1 on CUDA).
-
-    On CUDA more processes do not help: on the H200, 4 workers gave 8 700 images/s against 19 500 for one, the
-    parent's unpickling of 220 MB batches from the queues being the bound.
-    """
-    dev = resolve_device(args.device)
-    # On CUDA the OpenCV augmentation (a CPU post-process, ~0.3 ms/image, reported in the stages) would cap the
-    # rate at the host; the simulator + renderer figure is physics + render + device→host copy.
-    counts = args.sim_workers or ([1] if dev.is_cuda else [os.cpu_count() or 1])
-    return [knife_net.sim_throughput(device=args.device, quick=args.quick, augment=not dev.is_cuda, workers=w)
-            for w in counts]  # fmt: skip
+def bench_sim(args) -> dict[str, Any]:
+    """``knife_net.stream_throughput`` on ``--device`` (4096 worlds on CUDA, 16 on the CPU)."""
+    return knife_net.stream_throughput(device=args.device, batches=2 if args.quick else 4)
 
 
 def _print_row(row: dict[str, Any]) -> None:
@@ -246,11 +238,9 @@ def summarize(rows: list[dict[str, Any]], sim: dict[str, Any] | None = None) -> 
             out.append({"row": f"CUDA batch {r['batch']}, {r['variant']} (input on device)",
                         "value": f"{r['images_per_s']:.0f} images/s", "goal": r["goal"], "ok": r["ok"]})  # fmt: skip
     if sim:
-        res = f"{sim['width']}×{sim['height']}, {'with' if sim.get('augment') else 'without'} augmentation"
-        out.append({"row": f"simulator + renderer, end to end ({sim['workers']} process(es), {res})",
+        out.append({"row": f"streamed generator, end to end ({sim['batch_worlds']} worlds, preprocessing incl.)",
                     "value": f"{sim['images_per_s']:.0f} images/s", "goal": "CPU ≥ 300, GPU ≥ 20 000",
-                    "ok": sim["images_per_s"] >= (20_000 if sim["device"].startswith("cuda") else 300)})  # fmt: skip
-        out.append({"row": "renderer only (no host copy)", "value": f"{sim['render_only_images_per_s']:.0f} images/s"})
+                    "ok": sim["images_per_s"] >= (300 if sim["device"] == "cpu" else 20_000)})  # fmt: skip
     return out
 
 
@@ -280,8 +270,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16", "fp16"])
     ap.add_argument("--min-s", type=float, default=1.0, help="minimum seconds per throughput row")
     ap.add_argument("--skip-cpu", action="store_true", help="only the CUDA rows (and preprocessing)")
-    ap.add_argument("--sim", action="store_true", help="also run knife_net.sim_throughput")
-    ap.add_argument("--sim-workers", type=int, nargs="+", default=None, help="worker processes of the sim rows")
+    ap.add_argument("--sim", action="store_true", help="also run knife_net.stream_throughput")
     ap.add_argument("--quick", action="store_true", help="smoke run: 30 calls, small batches")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_knife.json"))
     args = ap.parse_args(argv)
@@ -325,10 +314,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     if dev.is_cuda:
         result["rows"] += bench_cuda(model, pre, ranges, args, frame, dev)
     if args.sim:
-        result["sim_runs"] = bench_sim(args)
-        result["sim"] = max(result["sim_runs"], key=lambda r: r["images_per_s"])
-        for r in result["sim_runs"]:
-            print("sim", json.dumps(r), file=sys.stderr)
+        result["sim"] = bench_sim(args)
+        print("sim", json.dumps(result["sim"]), file=sys.stderr)
     result["summary"] = summarize(result["rows"], result.get("sim"))
     result["loadavg_start_end"] = [load0, os.getloadavg()]
     result["wall_s"] = time.perf_counter() - t0

@@ -5,7 +5,6 @@ format (docs/DATASET.md), the MobileNetV2 model, training/evaluation loops, the 
 Public API only; each topic lives in a ``_``-prefixed module that declares its ``__all__``.
 """
 
-from ._augment import *  # noqa: F403
 from ._contact import *  # noqa: F403
 from ._dataset import *  # noqa: F403
 from ._demo import *  # noqa: F403
@@ -17,7 +16,6 @@ from ._preprocess_device import *  # noqa: F403
 from ._recipe import *  # noqa: F403
 from ._runtime import *  # noqa: F403
 from ._sim import *  # noqa: F403
-from ._simgen import *  # noqa: F403
 from ._stream import *  # noqa: F403
 from ._stream_profiles import *  # noqa: F403
 from ._streamdata import *  # noqa: F403

@@ -13,7 +13,7 @@ fields, so one batch holds many different knives:
 * the scene: blade/dot/plaster/clamp colours, plaster smudges over a fraction of the dots, a background plane at a
   random distance, plain or textured (builtin checker / gradient / noise textures with a random tint and scale), up
   to ``n_clutter`` boxes lying on it, a point light, and the mount camera's pose within its mounting tolerance;
-* loads are dead tip forces whose tip angles spread over ``[0, phi_max]`` (:func:`knife_net.sample_loads`'s law,
+* loads are dead tip forces whose tip angles spread over ``[0, phi_max]`` (the law of the datasets,
   drawn on the device); the settle runs a fixed number of steps (no host synchronization) and the labels are the
   simulator's tip pose;
 * each settled state is rendered ``frames_per_state`` times, the scene and camera redrawn per frame; then a sensor
@@ -90,7 +90,7 @@ class _Slots:
 def build_template_mjcf(family: KnifeFamily, camera: CameraParams, slots: _Slots, n_clutter: int) -> str:
     """MJCF of the family's template: the nominal blade chain, ``(N + 1)·KX·NY`` dot slots, clutter, textures.
 
-    Geom names as :func:`knife_net.build_mjcf` (``clamp``, ``blade_root``, ``blade_<j>``, ``background``) plus
+    Geom names ``clamp``, ``blade_root``, ``blade_<j>``, ``background``, plus
     ``dot_<j>_<k>`` (slot ``k`` of link ``j``) and ``clutter_<i>``; materials ``bgmat_<i>``.
     """
     knife = family.nominal()
@@ -294,6 +294,7 @@ class KnifeStream:
         self.geometry: dict[str, torch.Tensor] = {}
         self.timer: dict[str, float] | None = None
         wp.synchronize_device(self.device.warp)
+        self.set_knife(self.profile.family.nominal())
 
     def _warp(self) -> Any:
         """Scope for Warp/MuJoCo Warp launches: this device and, on CUDA, torch's current stream.
@@ -641,6 +642,43 @@ class KnifeStream:
             "noise": noise,
         }
 
+    # ------------------------------------------------------------------------------------------- given loads
+    def settle(self, force_m: Any, moment_nm: Any = None, steps: int | None = None) -> torch.Tensor:
+        """Equilibrium of the current knives under given dead tip loads, from the undeformed blade.
+
+        ``force_m`` ``(B, 2)``: N along ``x_M`` and ``z_M``; ``moment_nm`` ``(B,)``: N·m, positive bends toward
+        ``+z_M``. The knives are those last set (the family's nominal knife at construction, :meth:`set_knife`,
+        :meth:`begin_episode` or :meth:`next`). Returns :meth:`labels`.
+        """
+        f = torch.as_tensor(force_m, dtype=torch.float64, device=self.tdev)
+        check(tuple(f.shape) == (self.B, 2) and bool(torch.isfinite(f).all()), "force_m", tuple(f.shape),
+              f"a finite ({self.B}, 2) array")  # fmt: skip
+        mo = torch.zeros(self.B, dtype=torch.float64, device=self.tdev) if moment_nm is None else torch.as_tensor(
+            moment_nm, dtype=torch.float64, device=self.tdev)  # fmt: skip
+        check(tuple(mo.shape) == (self.B,), "moment_nm", tuple(mo.shape), f"({self.B},)")
+        self._settle({"fx_n": f[:, 0], "fz_n": f[:, 1], "moment_nm": mo}, steps=steps)
+        return self.labels()
+
+    def set_knife(self, knife: KnifeParams) -> None:
+        """Every world's blade is ``knife`` (its geometry, stiffness and dot grid)."""
+        knife.validate()
+        v = lambda x: torch.full((self.B,), float(x), dtype=torch.float64, device=self.tdev)  # noqa: E731
+        self._apply_geometry({"length_mm": v(knife.length_mm), "width_mm": v(knife.width_mm),
+                              "thickness_mm": v(knife.thickness_mm), "youngs_gpa": v(knife.youngs_gpa),
+                              "dot_pitch_mm": v(knife.dot_pitch_mm), "dot_mm": v(knife.dot_diameter_mm)})  # fmt: skip
+
+    def render(self, scene: bool = True, sensor: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames of the current state: uint8 RGB ``(B, H, W, 3)`` and uint16 depth mm ``(B, H, W)`` (clean).
+
+        ``scene`` draws a new scene (colours, light, camera mount error) from the profile first; ``sensor``
+        applies the sensor model to the RGB frames.
+        """
+        if scene:
+            self._draw_scene()
+        self._render()
+        rgb = self._sensor(self._rgb_t)[0] if sensor else self._rgb_t.clone()
+        return rgb, self._depth_t.clone()
+
     # ------------------------------------------------------------------------------------------- closed-loop use
     def begin_episode(self) -> dict[str, torch.Tensor]:
         """One knife and one scene per world for a closed-loop episode (:meth:`render_loads` then keeps them).
@@ -738,7 +776,7 @@ class KnifeStream:
 
     def label_ranges(self) -> dict[str, list[float]]:
         """Declared label ranges of this stream (normalization): those of the family's longest knife."""
-        from ._simgen import sim_label_ranges
+        from ._streamdata import sim_label_ranges
 
         L = _range_hi(self.profile.family.length_mm)
         return sim_label_ranges(KnifeParams(length_mm=L), self.profile.phi_max_deg)

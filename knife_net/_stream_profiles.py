@@ -184,7 +184,8 @@ class StreamProfile(Config):
         family: blade geometry ranges.
         scene: scene randomization.
         sensor: camera model.
-        phi_max_deg: tip angle the largest loads reach (as :func:`knife_net.sample_loads`).
+        phi_max_deg: tip angle the largest loads reach: the load size is uniform up to the elastica's ``α`` at
+            this tip angle for the force tilt.
         beta_deg: force tilt range from ``+z_M`` toward ``−x_M``.
         moment_frac: tip-moment share of the loads.
     """

@@ -29,7 +29,38 @@ from ._stream_profiles import StreamProfile, stream_profile
 
 log = logging.getLogger(__name__)
 
-__all__ = ["frame_camera_pose", "shared_states", "stream_throughput", "write_stream_dataset"]
+__all__ = [
+    "frame_camera_pose",
+    "shared_states",
+    "sim_dataset_meta",
+    "sim_label_ranges",
+    "stream_throughput",
+    "write_stream_dataset",
+]
+
+
+def sim_label_ranges(knife: KnifeParams, phi_max_deg: float) -> dict[str, list[float]]:
+    """Declared label ranges (normalization and loader bounds) of a simulated set whose loads aim at ``phi_max_deg``."""
+    L = float(knife.length_mm)
+    return {
+        "dx_mm": [-1.0, round(0.3 * L, 1)],
+        "dz_mm": [-1.0, round(0.65 * L, 1)],
+        "dphi_deg": [-1.0, phi_max_deg + 10],
+    }
+
+
+def sim_dataset_meta(
+    knife: KnifeParams, camera: CameraParams, phi_max_deg: float, input_size: int, generator: dict[str, Any]
+) -> dict[str, Any]:
+    """``DatasetWriter`` meta of a simulated set: camera, knife, label ranges, preprocessing ROI, generator config."""
+    return {
+        "camera": camera,
+        "knife": knife,
+        "label_ranges": sim_label_ranges(knife, phi_max_deg),
+        "source": "sim",
+        "preprocess": {"roi": list(recommended_roi(camera, knife, phi_max_deg)), "input_size": input_size},
+        "generator": generator,
+    }
 
 
 def write_stream_dataset(
@@ -68,7 +99,6 @@ def write_stream_dataset(
     from tqdm.auto import tqdm
 
     from ._dataset import dataset_hash
-    from ._simgen import sim_dataset_meta
 
     check(isinstance(n_states, int) and n_states >= 1, "n_states", n_states, "an int >= 1")
     name = profile if isinstance(profile, str) else "custom"

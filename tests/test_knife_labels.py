@@ -16,7 +16,7 @@ import pytest
 from knife_net import (
     CameraParams,
     KnifeParams,
-    KnifeSim,
+    KnifeStream,
     LabelParams,
     depth_to_points,
     elastica_tip,
@@ -196,14 +196,14 @@ CAM_FULL = CameraParams(width=640, height=480, crop=(0, 0, 1, 1))  # the RealSen
 @pytest.fixture(scope="module")
 def full_frames():
     """Six states spanning the label range rendered at 640 × 480 (uint16 mm depth)."""
-    sim = KnifeSim(KNIFE, CAM_FULL, nworld=6, device="cpu")
+    sim = KnifeStream("none", CAM_FULL, batch=6, device="cpu")
+    sim.set_knife(KNIFE)
     a = np.array([0.0, 0.5, 1.0, 2.0, 1.5, 1.8])
     b = np.array([0.0, 0.0, 0.0, 0.0, 0.5, 0.7])
     F = a * KNIFE.ei_nm2 / (KNIFE.length_mm * 1e-3) ** 2
-    sim.set_loads(np.stack([-F * np.sin(b), F * np.cos(b)], axis=1))
-    sim.settle()
+    gt = sim.settle(np.stack([-F * np.sin(b), F * np.cos(b)], axis=1)).cpu().numpy()
     _rgb, depth = sim.render()
-    return depth, sim.ground_truth()
+    return depth.cpu().numpy(), gt
 
 
 def test_full_frame_matches_ground_truth(full_frames):

@@ -47,21 +47,19 @@ def test_dot_slots_hold_the_whole_grid(family_batch):
         assert used[i].sum() == nx * ny, f"world {i}: {used[i].sum()} slots for a {nx} x {ny} grid"
 
 
-def test_single_knife_render_equals_the_simulator():
-    """The template set to the target knife renders the same depth as KnifeSim's own model of it."""
+def test_single_knife_labels_are_the_settled_loads():
+    """``next`` on the fixed-knife profile gives the labels that settling its own drawn loads gives again."""
     st = kn.KnifeStream("none", batch=3, device="cpu", seed=2)
     out = st.next(depth=True)
     P = {k: v.numpy() for k, v in out["params"].items()}
-    sim = kn.KnifeSim(nworld=3, device="cpu")
     EI, L = kn.KnifeParams().ei_nm2, 0.1
     F, br = P["alpha"] * EI / L**2, np.radians(P["beta_deg"])
-    sim.set_loads(np.stack([-F * np.sin(br), F * np.cos(br)], 1))
-    sim.reset_state()
-    sim.settle()
-    np.testing.assert_allclose(out["labels"].numpy(), sim.ground_truth(), atol=2e-4)
-    sim.randomize(kn.randomization_profile("none"))
-    _, depth = sim.render()
-    np.testing.assert_array_equal(out["depth"].numpy(), depth)
+    again = kn.KnifeStream("none", batch=3, device="cpu", seed=7)
+    M = P["mu"] * EI / L
+    gt = again.settle(np.stack([-F * np.sin(br), F * np.cos(br)], 1), M).numpy()
+    np.testing.assert_allclose(out["labels"].numpy(), gt, atol=2e-4)
+    ref = [kn.elastica_tip(100.0, EI, (-f * np.sin(b), f * np.cos(b)), m) for f, b, m in zip(F, br, M, strict=True)]
+    np.testing.assert_allclose(gt[:, 2], [r.dphi_deg for r in ref], rtol=0.03)
 
 
 def test_seeded_and_ood_ranges_lie_outside_training():

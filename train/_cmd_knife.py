@@ -7,7 +7,7 @@
 - ``pretrain`` / ``train --data``: the file path (every layer, or the thesis's frozen last five layers from a
   pretrained checkpoint); ``--samples 100 300 1000 3000`` runs the transfer-vs-scratch study.
 - ``eval``: the metric keys on a split and per OOD set, predicted-vs-true PNGs, ``predictions.csv``, the MAE table.
-- ``bench``: runtime (CPU batch 1 with preprocessing; CUDA batch 1 and batched) and simulator throughput.
+- ``bench``: runtime (CPU batch 1 with preprocessing; CUDA batch 1 and batched) and the streamed generator's throughput.
 """
 
 from __future__ import annotations
@@ -404,7 +404,7 @@ class KnifeBenchConfig(Config):
 
     Attributes:
         checkpoint: knife checkpoint to time (empty = the default model with random weights).
-        sim: also measure simulator + renderer throughput (``knife_net.sim_throughput``).
+        sim: also measure the streamed generator's throughput (``knife_net.stream_throughput``).
         cpu: include the CPU rows (the CUDA rows run whenever the device is CUDA).
         quick: smoke run (30 calls, small batches).
     """

@@ -109,3 +109,17 @@ def test_gymnasium_vector_env_and_wrappers():
     assert np.all(total < 0) and np.all(total > -30), "minus the inclination error in degrees per step"
     with pytest.raises(ValueError, match="action_mode"):
         envs.PlasteringVectorEnv(1, action_mode="torque")
+
+
+def test_plaster_rerun_recording_holds_the_logged_series(tmp_path):
+    pytest.importorskip("rerun")
+    from cfw_learn import viz
+    from train.experiments import plastering
+
+    rng = np.random.default_rng(3)
+    lg = {k: rng.normal(size=(7, 2)) for k in ("incl", "incl_est", "normal_n")}
+    path = tmp_path / "p.rrd"
+    plastering._rerun({"truth": {"log": lg}}, path)
+    for ent, key in (("truth/inclination/true", "incl"), ("truth/force", "normal_n")):
+        got = viz.read_component(path, ent, "Scalars:scalars", timeline="t")
+        np.testing.assert_allclose(np.concatenate(got), lg[key][:, 0], rtol=0, atol=1e-12)

@@ -234,7 +234,11 @@ def run(cfg: CONFIG, ctx) -> Result:
             w = kn.write_stream_dataset(root, profile, n_states, fps, cfg.seed + i, "test", ctx.device, cfg.batch)
             lab = label_dataset(root, cfg.thesis_cubic)
             err = lab["est"] - lab["truth"]
-            r = {"lab": lab, "stats": error_stats(err), "bins": binned_stats(lab["truth"][:, 2], err, cfg.bin_deg)}
+            r: dict[str, Any] = {
+                "lab": lab,
+                "stats": error_stats(err),
+                "bins": binned_stats(lab["truth"][:, 2], err, cfg.bin_deg),
+            }
             r["dataset_hash"], r["seed"] = w["dataset_hash"], cfg.seed + i
             if cfg.thesis_cubic:
                 ez = lab["est_zx"] - lab["truth"]

@@ -70,7 +70,7 @@ class PlasterRunConfig(Config):
     def validate(self) -> None:
         """Check the modes and sizes."""
         super().validate()
-        check(all(m in MODES for m in self.modes) and self.modes, "modes", self.modes, f"modes among {MODES}")
+        check(bool(self.modes) and all(m in MODES for m in self.modes), "modes", self.modes, f"modes among {MODES}")
         check(isinstance(self.worlds, int) and self.worlds >= 1, "worlds", self.worlds, "an int >= 1")
         check(isinstance(self.seed, int) and self.seed >= 0, "seed", self.seed, "an int >= 0")
 
@@ -199,19 +199,17 @@ def _plot_tip(out: dict, path: Path) -> Path:
 def _rerun(out: dict, path: Path) -> None:
     from cfw_learn import viz
 
-    rr = viz.rerun_module()
-    if rr is None:
-        log.warning("rerun is not installed: no recording")
-        return
-    rec = rr.RecordingStream("cfw_plaster")
-    for mode, r in out.items():
-        lg = r["log"]
-        for i in range(len(lg["incl"])):
-            rec.set_time("t", duration=i * 0.01)
-            rec.log(f"{mode}/inclination/true", rr.Scalars(float(lg["incl"][i, 0])))
-            rec.log(f"{mode}/inclination/estimate", rr.Scalars(float(lg["incl_est"][i, 0])))
-            rec.log(f"{mode}/force", rr.Scalars(float(lg["normal_n"][i, 0])))
-    rec.save(str(path))
+    rec = viz.recording("cfw_plaster", path)
+    try:
+        for mode, r in out.items():
+            lg = r["log"]
+            for i in range(len(lg["incl"])):
+                viz.set_time(rec, "t", seconds=i * 0.01)
+                viz.log_scalars(rec, f"{mode}/inclination/true", float(lg["incl"][i, 0]))
+                viz.log_scalars(rec, f"{mode}/inclination/estimate", float(lg["incl_est"][i, 0]))
+                viz.log_scalars(rec, f"{mode}/force", float(lg["normal_n"][i, 0]))
+    finally:
+        viz.close(rec)
 
 
 def identify(cell: Any, device: Any, step_deg: float = 2.0, seconds: float = 2.5) -> dict[str, Any]:
@@ -237,6 +235,8 @@ def identify(cell: Any, device: Any, step_deg: float = 2.0, seconds: float = 2.5
             b.X_d[:, :3, :3] = new[:, :3, :3] @ b.R_tcp_M.T
             b.X_d[:, :3, 3] = new[:, :3, 3]
         b.pattern()
+    if b.log is None:
+        raise RuntimeError("PlasterBatch.start_log did not start a log")
     incl = b.log["incl"][:, 0].cpu().numpy()
     y = -np.radians(incl - incl[:50].mean())
     t = np.arange(len(y)) * 0.01

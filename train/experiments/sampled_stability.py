@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ def _demo_params() -> ctl.ContactParams:
 
 
 def _kf_settings(T: float) -> dict[str, ctl.SampledLoop | None]:
-    adj = dict(cycle=T, delay=1, hold="linear")
+    adj: dict[str, Any] = dict(cycle=T, delay=1, hold="linear")
     return {
         "continuous (thesis)": None,
         "3-mass, sampled (ZOH)": ctl.SampledLoop(structure="three_mass", cycle=T, delay=0, hold="zoh"),

@@ -156,7 +156,8 @@ def evaluate_params(
         device: Where the worlds run.
         seed: World ``i`` uses noise seed ``seed + i``.
         max_batch: Worlds per batch (0: 4096 on CPU, 65536 on CUDA).
-        record: Also return ``force`` ``(N, steps)``, the true contact force after every cycle.
+        record: Also return ``force`` ``(N, steps)``, the true contact force after every cycle (NaN after a
+            chunk's early stop).
         progress: Optional ``tqdm`` bar, advanced by the number of worlds of each finished chunk.
 
     Returns:
@@ -178,7 +179,7 @@ def evaluate_params(
         batch.seed(torch.as_tensor(seed + pad))
         batch.pin(env_stiffness=K[pad], log_params=lp[pad])
         batch.reset()
-        trace = torch.empty(steps, B, dtype=torch.float64, device=dev.torch) if record else None
+        trace = torch.full((steps, B), math.nan, dtype=torch.float64, device=dev.torch) if record else None
         dummy = torch.zeros(B, 5, dtype=torch.float64, device=dev.torch)
         for k in range(steps):
             batch._advance(batch.space.to_log(dummy))
@@ -186,7 +187,8 @@ def evaluate_params(
                 trace[k] = batch.F_true
             if k % 25 == 24 and bool(batch.unstable.all()):
                 break
-        m = {k: v.detach().cpu().numpy()[: len(idx)] for k, v in batch.metrics().items()}
+        # copies: on the CPU .cpu() is the batch's own tensor, which the next chunk overwrites in place
+        m = {k: v.detach().to("cpu", copy=True).numpy()[: len(idx)] for k, v in batch.metrics().items()}
         if trace is not None:
             m["force"] = trace.T.cpu().numpy()[: len(idx)]
         for k, v in m.items():

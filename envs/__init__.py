@@ -13,6 +13,8 @@ Public API (see docs/ENVS.md):
 * Tuning: :func:`tune_impedance` (grid + CEM over thousands of worlds), :func:`stability_map`,
   :func:`evaluate_params`; the loop model :func:`sampled_kf_max` / :func:`stable_intervals` (root locus of
   the sampled force loop), :func:`loop_step_response`, :func:`loop_poles`.
+* Sharding (docs/SCALE.md): :class:`ShardedEvaluate` — :func:`evaluate_params` cut into shards of any size with
+  the same per-world numbers; :class:`PinnedWorlds` — the warm worker of one shard runner; :func:`local_map`.
 * :func:`demo_step` — the small tuning sweep of ``cfw demo``.
 """
 
@@ -37,6 +39,7 @@ from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_ma
 from ._params import ImpedanceSpace
 from ._plaster import PlasterBatch, PlasterConfig, episode_metrics
 from ._plaster_env import PlasteringEnv, PlasteringVectorEnv
+from ._shard import PinnedWorlds, ShardedEvaluate, chunk_worlds, local_map
 from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
 from ._vector import ContactImpedanceVectorEnv
 
@@ -89,13 +92,17 @@ __all__ = [
     "PlasterConfig",
     "PlasteringEnv",
     "PlasteringVectorEnv",
+    "PinnedWorlds",
     "RewardConfig",
     "SB3VecEnv",
     "SensorConfig",
     "ServoConfig",
+    "ShardedEvaluate",
     "TuneConfig",
     "default_config",
+    "chunk_worlds",
     "episode_metrics",
+    "local_map",
     "demo_step",
     "evaluate_params",
     "loop_poles",

@@ -17,6 +17,7 @@ import dataclasses
 import itertools
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -288,13 +289,16 @@ def _model_seeds(env_cfg: ContactEnvConfig, tc: TuneConfig, Ks: np.ndarray) -> n
     return np.asarray(seeds, float)
 
 
-def tune_impedance(tc: TuneConfig, device: str | Device | None = "cpu", progress: bool = True) -> dict:
+def tune_impedance(
+    tc: TuneConfig, device: str | Device | None = "cpu", progress: bool = True, evaluate: Callable = evaluate_params
+) -> dict:
     """Grid search then CEM per environment stiffness; returns the best parameters and their metrics.
 
     Args:
         tc: Tuning config (``quick`` applied here).
         device: Where the worlds run.
         progress: Show ``tqdm`` bars.
+        evaluate: Runs the candidate worlds: :func:`evaluate_params` or an equivalent (``envs.ShardedEvaluate``).
 
     Returns:
         JSON-ready dict: ``per_stiffness`` (best physical and log10 parameters, worst-case metrics over
@@ -320,7 +324,7 @@ def tune_impedance(tc: TuneConfig, device: str | Device | None = "cpu", progress
     log.info("tuning %d stiffnesses: grid %d + CEM %d×%d per stiffness", S, G, tc.cem_iterations, tc.cem_population)
     lp = np.concatenate([grid] * S)
     Kw = np.repeat(Ks, G)
-    m = evaluate_params(env_cfg, lp, Kw, device, tc.seed, tc.max_batch, progress=bar)
+    m = evaluate(env_cfg, lp, Kw, device, tc.seed, tc.max_batch, progress=bar)
     c = cost(m, tc).reshape(S, G)
     R = tc.cem_restarts
     order = np.argsort(c, 1)
@@ -343,8 +347,8 @@ def tune_impedance(tc: TuneConfig, device: str | Device | None = "cpu", progress
         x[:, :, 0] = inc  # keep each restart's incumbent in its population
         Q = tc.cem_seeds
         xs = np.repeat(x.reshape(-1, 5), Q, 0)  # each candidate on Q noise seeds, its cost the worst
-        mm = evaluate_params(env_cfg, xs, np.repeat(Ks, R * Pr * Q), device, tc.seed + 7919 * (it + 1),
-                             tc.max_batch, progress=bar)  # fmt: skip
+        mm = evaluate(env_cfg, xs, np.repeat(Ks, R * Pr * Q), device, tc.seed + 7919 * (it + 1), tc.max_batch,
+                      progress=bar)  # fmt: skip
         cc = cost(mm, tc).reshape(S, R, Pr, Q).max(-1)
         o = np.argsort(cc, 2)
         elite = np.take_along_axis(x, o[..., :n_el, None], 2)
@@ -362,8 +366,8 @@ def tune_impedance(tc: TuneConfig, device: str | Device | None = "cpu", progress
         log.info("CEM iteration %d: best cost per stiffness %s", it + 1, np.round(best_c, 3).tolist())
     # Re-evaluate the winners on fresh seeds; report the worst case.
     lp_e = np.repeat(best, tc.eval_seeds, 0)
-    me = evaluate_params(env_cfg, lp_e, np.repeat(Ks, tc.eval_seeds), device, tc.seed + 10**6, tc.max_batch,
-                         record=True, progress=bar)  # fmt: skip
+    me = evaluate(env_cfg, lp_e, np.repeat(Ks, tc.eval_seeds), device, tc.seed + 10**6, tc.max_batch,
+                  record=True, progress=bar)  # fmt: skip
     bar.close()
     R = tc.eval_seeds
     km = sampled_kf_max(
@@ -409,8 +413,12 @@ def tune_impedance(tc: TuneConfig, device: str | Device | None = "cpu", progress
 
 
 # -------------------------------------------------------------------------------------- stability map
-def stability_map(tc: TuneConfig, device: str | Device | None = "cpu", progress: bool = True) -> dict:
+def stability_map(
+    tc: TuneConfig, device: str | Device | None = "cpu", progress: bool = True, evaluate: Callable = evaluate_params
+) -> dict:
     """Simulated stable/oscillatory/unstable classes over ``K_r/K_e × τ_r/τ_e`` and the loop-model prediction.
+
+    ``evaluate`` runs the worlds: :func:`evaluate_params` or an equivalent (``envs.ShardedEvaluate``).
 
     Returns:
         JSON-ready dict with the axes, ``simulated`` and ``predicted`` class grids (``[i_time][i_stiff]``),
@@ -439,7 +447,7 @@ def stability_map(tc: TuneConfig, device: str | Device | None = "cpu", progress:
         if lp[:, j].min() < lo - 1e-9 or lp[:, j].max() > hi + 1e-9:
             raise ValueError(f"stability map: {name} leaves the bounds [{lo}, {hi}] (log10); narrow the map ranges")
     bar = tqdm(total=len(lp), desc="stability map (worlds)", disable=not progress, leave=False)
-    sim = evaluate_params(env_cfg, lp, np.full(len(lp), Ke), device, tc.seed, tc.max_batch, progress=bar)
+    sim = evaluate(env_cfg, lp, np.full(len(lp), Ke), device, tc.seed, tc.max_batch, progress=bar)
     bar.close()
     cls_sim = np.where(
         sim["unstable"] | sim["growing"],

@@ -4,7 +4,8 @@ Per environment stiffness, a grid search then CEM over the normal-axis impedance
 ratio, virtual mass, PD gains) of the one ComplianceController on the analytic plant (or the MuJoCo plant
 with ``--set env.plant=mujoco``), every candidate one world of one batch. Writes ``results.json`` (best
 parameters, their worst-case metrics over fresh seeds, spec verdicts, the stability map), ``results.md``
-(the table), ``stability_map.png``, ``responses.png`` and ``cem_history.png``.
+(the table), ``stability_map.png``, ``responses.png`` and ``cem_history.png``. With ``--scale`` the candidate
+worlds run in shards on Ray actors (:mod:`train._scale`, same numbers) and ``scale.json`` is written too.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from envs._plots import plot_history, plot_responses, plot_stability_map
 from envs._tuning import TuneConfig, stability_map, tune_impedance
 
 from ._command import RunContext, command
+from ._scale import add_scale_arguments, sharded_evaluate
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +26,7 @@ log = logging.getLogger(__name__)
 def _args(p) -> None:
     p.add_argument("--quick", dest="cfg_quick", action="store_const", const=True, default=None,
                    help="small CPU profile (3 stiffnesses, 3-point grid, short CEM, 8x8 map)")  # fmt: skip
+    add_scale_arguments(p)
 
 
 def results_table(tune: dict) -> str:
@@ -62,8 +65,9 @@ def results_table(tune: dict) -> str:
 )
 def tune(cfg: TuneConfig, ctx: RunContext) -> dict:
     """Run the tuning and the stability map; returns the summary metrics."""
-    res = tune_impedance(cfg, ctx.device, progress=not ctx.json)
-    smap = stability_map(cfg, ctx.device, progress=not ctx.json)
+    with sharded_evaluate(ctx) as evaluate:  # envs.evaluate_params itself without --scale
+        res = tune_impedance(cfg, ctx.device, progress=not ctx.json, evaluate=evaluate)
+        smap = stability_map(cfg, ctx.device, progress=not ctx.json, evaluate=evaluate)
     files = [
         plot_stability_map(smap, ctx.path("stability_map.png")).name,
         plot_responses(res, ctx.path("responses.png")).name,

@@ -20,7 +20,10 @@ here: they come from the declarations in :mod:`train.experiments` (``register(..
 
 Every command then takes ``--device``, ``--out DIR`` (default ``runs/<command>/<timestamp>/``),
 ``--json`` (metrics JSON on stdout), ``--rerun FILE.rrd``, ``--config FILE`` and ``--set key=value``;
-the resolved config is saved as ``config.yaml`` and the metrics as ``metrics.json`` in the out dir.
+the resolved config is saved as ``config.yaml`` and the metrics as ``metrics.json`` in the out dir. A command's own
+flags with dest ``cfg_<key>`` override config keys; those with dest ``opt_<name>`` are run options
+(``ctx.options[name]``, e.g. ``--scale``), never part of the config. Under ``torchrun`` (``WORLD_SIZE`` > 1) every
+rank runs the command into the one ``--out`` it must be given, and only rank 0 writes these two files.
 Nothing heavy is imported at module level here (``cfw_learn`` only inside :func:`execute`).
 """
 
@@ -32,6 +35,7 @@ import datetime as _dt
 import importlib
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -56,6 +60,8 @@ class RunContext:
         rerun: Path for a rerun recording, or ``None`` when not requested.
         json: ``--json`` was given (stdout is reserved for the metrics JSON).
         name: The command's name, e.g. ``"safety reproduce"``.
+        options: Run options of the command's own flags with dest ``opt_<name>`` (how to run, not what: never
+            config keys, never in ``config.yaml``), e.g. ``options["scale"]`` of ``--scale``.
     """
 
     device: Device
@@ -63,6 +69,7 @@ class RunContext:
     rerun: Path | None
     json: bool
     name: str
+    options: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def path(self, name: str) -> Path:
         """A file path inside the out folder."""
@@ -179,11 +186,17 @@ def execute(cmd: Command, args: argparse.Namespace) -> int:
     cfg = cfg.override(extra)
     cfg.validate()
     device = resolve_device(args.device)
+    ranks = int(os.environ.get("WORLD_SIZE") or 1)  # under torchrun: every rank runs the command, rank 0 writes
+    main_rank = os.environ.get("RANK", "0") in ("", "0")
+    if ranks > 1 and args.out is None:
+        raise ValueError(f"WORLD_SIZE={ranks} (torchrun): give --out, the one folder every rank shares")
     out = (args.out or default_out(cmd.name)).resolve()
     out.mkdir(parents=True, exist_ok=True)
     rerun = args.rerun or (out / cmd.default_rerun if cmd.default_rerun else None)
-    ctx = RunContext(device=device, out=out, rerun=rerun, json=args.json, name=cmd.name)
-    cfg.save(out / "config.yaml")
+    options = {k[4:]: v for k, v in vars(args).items() if k.startswith("opt_")}
+    ctx = RunContext(device=device, out=out, rerun=rerun, json=args.json, name=cmd.name, options=options)
+    if main_rank:
+        cfg.save(out / "config.yaml")
     log.info("cfw %s on %s -> %s", cmd.name, device, out)
     t0 = time.perf_counter()
     metrics = dict(cmd.run(cfg, ctx) or {})
@@ -193,6 +206,8 @@ def execute(cmd: Command, args: argparse.Namespace) -> int:
     metrics.setdefault("out", str(out))
     if rerun is not None and Path(rerun).exists():
         metrics.setdefault("rerun", str(Path(rerun).resolve()))
+    if not main_rank:
+        return 0
     atomic_write_json(out / "metrics.json", metrics)
     if args.json:
         sys.stdout.write(json.dumps(json.loads((out / "metrics.json").read_text()), indent=2) + "\n")

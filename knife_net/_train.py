@@ -33,6 +33,7 @@ from torch import nn
 
 from cfw_learn import Config, atomic_write_bytes, atomic_write_json, check, check_positive, resolve_device
 
+from . import _ddp
 from ._dataset import KnifeDataset, dataset_hash
 from ._model import (
     LABEL_KEYS,
@@ -116,6 +117,8 @@ class TrainConfig(Config):
             output, if it fits in this many GB (0 = never). Same result as running them every step — frozen
             blocks are in eval mode and never change — but each step runs only the trainable tail (at ``last5``,
             128 px, 2-core CPU: 3 200 instead of 102 training images/s, after a one-off pass at ≈ 100 images/s).
+        sync_bn: with several ranks (``torchrun``, see :mod:`knife_net._ddp`), normalize the trainable BatchNorm
+            layers over the global batch, so a step equals one process's step on the same batch.
     """
 
     epochs: int = 30
@@ -147,6 +150,7 @@ class TrainConfig(Config):
     time_budget_s: float = 0.0
     torch_threads: int = 1
     cache_frozen_gb: float = 4.0
+    sync_bn: bool = True
 
     @property
     def augments_on_device(self) -> bool:
@@ -613,9 +617,12 @@ def train(
             sees fresh frames rendered, randomized and preprocessed on the device (no PNG, no host copy);
             ``cfg.steps_per_epoch`` sets the epoch length.
 
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) the run is data-parallel (:mod:`knife_net._ddp`): ``batch_size`` is the
+    global batch, each rank steps on its stride of it, rank 0 evaluates and writes.
+
     Returns:
         ``{"best_epoch", "val" (best metrics), "last_val", "history", "best_checkpoint", "last_checkpoint",
-        "train_samples", "seconds", "train_images_per_s", "out_dir", "parameters"}``.
+        "train_samples", "seconds", "train_images_per_s", "out_dir", "parameters", "world_size"}``.
     """
     from tqdm.auto import tqdm
 
@@ -626,16 +633,18 @@ def train(
         raise ValueError(f"steps_per_epoch = {cfg.steps_per_epoch}: a streamed run needs an epoch length >= 1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg.save(out / "config.yaml")
+    dist, dev = _ddp.setup(resolve_device(cfg.device).torch)  # one rank: the device as resolved
+    if dist.main:
+        cfg.save(out / "config.yaml")
     seed_everything(cfg.seed)
-    dev = resolve_device(cfg.device).torch
     cuda = dev.type == "cuda"
     if not cuda and cfg.torch_threads and torch.get_num_threads() != cfg.torch_threads:
         log.info("train: torch.set_num_threads(%d) (was %d)", cfg.torch_threads, torch.get_num_threads())
         torch.set_num_threads(cfg.torch_threads)
     amp, cl = cfg.amp and cuda, cfg.channels_last
     fmt = torch.channels_last if cl else torch.contiguous_format
-    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed)  # the batch order: the same on every rank
+    aug_gen = gen if not dist.active else torch.Generator(device=dev).manual_seed(_ddp.rank_seed(cfg.seed, dist) + 1)
     x_tr = y_tr = None
     if stream is None:
         train_ds = _subsample(train_ds, cfg.max_train_samples, cfg.seed)
@@ -654,6 +663,7 @@ def train(
     else:
         if str(stream.device.torch) != str(dev):
             raise ValueError(f"the stream runs on {stream.device.torch}, training on {dev}: use one device")
+        stream.seed = _ddp.rank_seed(stream.seed, dist)  # disjoint frames on every rank
         pp = stream.preprocess
         scaler = LabelScaler(stream.label_ranges())
         source_meta = {
@@ -663,7 +673,8 @@ def train(
             "train_source": {"kind": "stream", "seed": stream.seed, "batch": stream.B},
         }
     x_va = y_va = None
-    if val_ds is not None and len(val_ds) > 0:
+    has_val = val_ds is not None and len(val_ds) > 0
+    if has_val and dist.main:
         if val_ds.preprocess != pp:
             val_ds = val_ds.with_preprocess(pp)
         x_va = torch.from_numpy(val_ds.load_uint8(cfg.num_workers, progress)).to(dev)
@@ -682,7 +693,7 @@ def train(
     log.info(
         "model: %d parameters, %d trainable (trainable=%r)", counts["total"], counts["trainable"], cfg.model.trainable
     )
-    start = 0 if stream is not None else _cache_start(model, cfg, x_tr, 0 if x_va is None else len(x_va), amp, fmt)
+    start = 0 if stream is not None else _cache_start(model, cfg, x_tr, len(val_ds) if has_val else 0, amp, fmt)
     cache_s = 0.0
     if start:
         tc = time.perf_counter()
@@ -692,6 +703,7 @@ def train(
             x_va = _frozen_features(model, x_va, start, cfg.batch_size, amp, fmt)
         cache_s = time.perf_counter() - tc
         log.info("cached the output of the %d frozen blocks %s in %.1f s", start, tuple(x_tr.shape[1:]), cache_s)
+    net = _ddp.wrap(model, dist, dev, cfg.sync_bn)  # the model itself on one rank
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, fused=cuda or None)
     if stream is None:
         n = len(x_tr)
@@ -701,21 +713,24 @@ def train(
     else:
         bs = cfg.batch_size
         steps_per_epoch = cfg.steps_per_epoch
-        source = _StreamBatches(stream, scaler, bs, gen)
+        source = _StreamBatches(stream, scaler, bs // dist.world, gen)
         stream_it = iter(source)
         n = steps_per_epoch * bs * cfg.epochs
+    check(bs % dist.world == 0, "batch_size", bs, f"a multiple of the {dist.world} ranks (the global batch)")
     epochs = cfg.epochs
     total = steps_per_epoch * epochs
     lr_total = [total]  # the schedule reads its length here, so a time budget can stretch it after epoch 1
     warm = round(cfg.warmup_epochs * steps_per_epoch)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _lr_lambda(lr_total[0], warm, cfg.min_lr_ratio)(step))
 
+    wdtype = next(model.parameters()).dtype  # float32; torch's default dtype when a reference check sets float64
+
     def file_batches():
         while True:
             perm = torch.randperm(len(x_tr), device=dev, generator=gen)
             for s in range(len(x_tr) // bs):
-                idx = perm[s * bs : (s + 1) * bs]
-                xb = x_tr[idx] if start else normalize_uint8(x_tr[idx])
+                idx = perm[s * bs : (s + 1) * bs][dist.rank :: dist.world]  # this rank's stride of the batch
+                xb = x_tr[idx] if start else normalize_uint8(x_tr[idx]).to(wdtype)
                 yield xb, y_tr[idx]
 
     batches = stream_it if source is not None else file_batches()
@@ -727,7 +742,7 @@ def train(
     t0 = time.perf_counter()
     t_train = 0.0
     # one bar over all steps (a CPU epoch can take most of an hour); the loss shown syncs every 50 steps
-    bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
+    bar = tqdm(total=total, desc="train", unit="step", disable=not progress or not dist.main)
     t_log = time.perf_counter()
     epoch = 0
     while epoch < epochs:
@@ -738,9 +753,9 @@ def train(
         for s in range(steps_per_epoch):
             xb, yb = next(batches)
             if not start:
-                xb = _augment(xb, cfg, gen)
+                xb = _augment(xb, cfg, aug_gen)
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
-                pred = model(xb.contiguous(memory_format=fmt), start)
+                pred = net(xb.contiguous(memory_format=fmt), start)
             loss = nn.functional.mse_loss(pred.float(), yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -760,21 +775,21 @@ def train(
                     epoch, s + 1, steps_per_epoch, float(loss_sum) / (s + 1), rate,
                     (steps_per_epoch - s - 1) * bs / rate,
                 )  # fmt: skip
-        train_loss = float(loss_sum) / max(1, steps_per_epoch)
+        train_loss = float(_ddp.mean_scalar(loss_sum, dist)) / max(1, steps_per_epoch)
         if cuda:
             torch.cuda.synchronize(dev)
         t_train += time.perf_counter() - te
         if epoch == 1 and cfg.time_budget_s > 0:
             per_epoch = time.perf_counter() - t0  # includes the first validation's share below only roughly
             fit = int((cfg.time_budget_s - per_epoch) // (1.05 * per_epoch)) + 1
-            epochs = max(2, min(cfg.epochs, fit))
+            epochs = _ddp.broadcast_int(max(2, min(cfg.epochs, fit)), dist, dev)
             lr_total[0] = steps_per_epoch * epochs
             bar.total = lr_total[0]
             log.info("time budget %.0f s: epoch 1 took %.1f s -> %d epochs", cfg.time_budget_s, per_epoch, epochs)
         row: dict[str, Any] = {"epoch": epoch, "train_loss": train_loss, "lr": sched.get_last_lr()[0]}
-        if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == epochs):
-            if x_tr is not None:
-                recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
+        if has_val and x_tr is not None and (epoch % cfg.eval_every == 0 or epoch == epochs):
+            recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)  # every rank: the same draws
+        if x_va is not None and (epoch % cfg.eval_every == 0 or epoch == epochs):  # rank 0 holds the set
             yp = _predict_tensor(model, x_va, cfg.eval_batch_size, amp, cl, start)
             row["val_loss"] = float(nn.functional.mse_loss(yp, y_va))
             last_val = metrics_from_predictions(
@@ -791,15 +806,17 @@ def train(
         row["seconds"] = time.perf_counter() - t0
         history.append(row)
         log.info("epoch %d: %s", epoch, {k: v for k, v in row.items() if k != "val"})
-        if epoch < epochs:  # an interrupted run keeps its latest epoch (the final last.pt follows below)
+        if epoch < epochs and dist.main:  # an interrupted run keeps its latest epoch (the final last.pt follows)
             save_checkpoint(out / "last.pt", model, epoch=epoch, metrics=last_val or {}, **ckpt_meta)
     bar.close()
-    if x_va is None and x_tr is not None:
+    if not has_val and x_tr is not None:
         recalibrate_bn(model, x_tr, cfg.recalibrate_bn, bs, gen, start)
-    save_checkpoint(out / "last.pt", model, epoch=epochs, metrics=last_val or {}, **ckpt_meta)
+    if dist.main:
+        save_checkpoint(out / "last.pt", model, epoch=epochs, metrics=last_val or {}, **ckpt_meta)
     if best is None:  # no validation set: the last epoch is the best
         best_epoch = epochs
-        save_checkpoint(out / "best.pt", model, epoch=epochs, metrics={}, **ckpt_meta)
+        if dist.main:
+            save_checkpoint(out / "best.pt", model, epoch=epochs, metrics={}, **ckpt_meta)
     seconds = time.perf_counter() - t0
     result = {
         "best_epoch": best_epoch,
@@ -820,9 +837,11 @@ def train(
         "device": str(dev),
         "dataset_hash": ckpt_meta["dataset_hash"],
         "out_dir": str(out),
+        "world_size": dist.world,
     }
-    atomic_write_json(out / "metrics.json", result)
-    plot_loss_curve(history, out / "loss.png")
+    if dist.main:
+        atomic_write_json(out / "metrics.json", result)
+        plot_loss_curve(history, out / "loss.png")
     return result
 
 

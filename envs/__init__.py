@@ -38,6 +38,7 @@ from ._demo import demo_step
 from ._loop_model import LoopCase, loop_poles, loop_step_response, sampled_kf_max, stable_intervals
 from ._params import ImpedanceSpace
 from ._plaster import PlasterBatch, PlasterConfig, episode_metrics
+from ._plaster import summarize as plaster_summary
 from ._plaster_env import PlasteringEnv, PlasteringVectorEnv
 from ._shard import PinnedWorlds, ShardedEvaluate, chunk_worlds, local_map
 from ._tuning import TuneConfig, evaluate_params, stability_map, tune_impedance
@@ -103,6 +104,7 @@ __all__ = [
     "chunk_worlds",
     "episode_metrics",
     "local_map",
+    "plaster_summary",
     "demo_step",
     "evaluate_params",
     "loop_poles",

@@ -275,6 +275,18 @@ class PlasterBatch:
         self.reset()
 
     # ------------------------------------------------------------------------------------------ set-up
+    def reseed(self, seeds: Any) -> None:
+        """New per-world seeds ``(B,)``, written in place (a captured CUDA graph stays valid), then :meth:`reset`.
+
+        The worlds then run as in a new batch built with these ``seeds``; the ``cnn`` mode's render stream keeps
+        the seed it was built with.
+        """
+        s = torch.as_tensor(seeds, dtype=torch.int64, device=self.device.torch).reshape(-1)
+        check(s.numel() == self.B, "seeds", seeds, f"{self.B} seeds")
+        self.seed_t.copy_(s)
+        self.key.copy_(_rng.episode_key(self.seed_t, torch.zeros_like(self.seed_t)))
+        self.reset()
+
     def set_reference_residual(self, residual: torch.Tensor) -> None:
         """Per-world offset (rad) ``(B,)`` of the inclination reference: the desired tip tangent, in place."""
         ref = math.radians(self.cfg.inclination_deg) + residual.to(torch.float64)

@@ -8,7 +8,11 @@ world's metrics (peak, return, steps, …) are those at the step where its whole
 
 :class:`ShardedEvaluate` cuts the worlds into *shards* of any size, and reproduces the chunked run bit for bit:
 
-* shard ``[a, b)`` runs in its own batch with seeds ``seed + a …`` (seeds are global), padded like a chunk;
+* shard ``[a, b)`` runs in its own batch with seeds ``seed + a …`` (seeds are global). Shards start at multiples
+  of ``align`` (64) worlds and their batches hold a multiple of it — padded like a chunk — except a last shard
+  that ends where the unsharded batch ends, which runs unpadded: then every world sits at the same position modulo
+  the SIMD width as in the unsharded batch, and in a vectorized loop's remainder exactly when it is there too (the
+  CPU kernels round the remainder differently in the last bit);
 * inside a shard, the worlds of one unsharded chunk form a *group*; the shard reports, per group, the first check
   step at which the whole group is unstable, and the group's metrics at that step and every later check step
   (only for groups that are all unstable, so a normal run carries no extra data);
@@ -36,9 +40,10 @@ from cfw_learn import Device, resolve_device
 from ._config import ContactEnvConfig
 from ._core import ContactBatch
 
-__all__ = ["PinnedWorlds", "ShardedEvaluate", "chunk_worlds", "local_map"]
+__all__ = ["ALIGN", "PinnedWorlds", "ShardedEvaluate", "chunk_worlds", "local_map"]
 
 _CHECK = 25  # evaluate_params tests "all unstable" after every 25th cycle (k % 25 == 24)
+ALIGN = 64  # shard starts and batch sizes: a multiple of every SIMD width × unroll of the CPU kernels
 
 
 def _host(v: torch.Tensor) -> np.ndarray:
@@ -59,7 +64,7 @@ class PinnedWorlds:
         cache: batches kept warm (least recently used dropped first).
     """
 
-    def __init__(self, device: str | Device | None = "cpu", cache: int = 4) -> None:
+    def __init__(self, device: str | Device | None = "cpu", cache: int = 8) -> None:
         self.device = resolve_device(device)
         self.cache = cache
         self._batches: OrderedDict[str, ContactBatch] = OrderedDict()
@@ -166,14 +171,16 @@ class ShardedEvaluate:
             :meth:`PinnedWorlds.run` (:meth:`train._scale.ShardPool.map`; or a local loop over one
             :class:`PinnedWorlds`).
         workers: shards are cut so that each of this many workers gets at least one (when ``shard_worlds`` is 0).
-        shard_worlds: worlds per shard (0: ``ceil(N / workers)`` rounded up to a multiple of ``align``, at most the
-            chunk size).
-        align: shard sizes are multiples of this (fewer distinct batch sizes to keep warm).
+        shard_worlds: worlds per shard (0: ``ceil(N / workers)``), rounded up to a multiple of ``align``, at most
+            the chunk size.
+        align: shard starts and batch sizes are multiples of this (module docstring; 1 turns that off).
     """
 
     def __init__(
-        self, map_shards: Callable[..., list[Any]], workers: int = 1, shard_worlds: int = 0, align: int = 64
+        self, map_shards: Callable[..., list[Any]], workers: int = 1, shard_worlds: int = 0, align: int = ALIGN
     ) -> None:
+        if not isinstance(align, int) or align < 1:
+            raise ValueError(f"align = {align!r}: expected an integer >= 1")
         if not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers = {workers!r}: expected an integer >= 1")
         if not isinstance(shard_worlds, int) or shard_worlds < 0:
@@ -182,9 +189,7 @@ class ShardedEvaluate:
 
     def shard_size(self, n: int, chunk: int) -> int:
         """Worlds per shard for ``n`` worlds whose unsharded chunks hold ``chunk`` worlds."""
-        if self.shard_worlds:
-            return min(self.shard_worlds, n)
-        s = -(-n // self.workers)
+        s = self.shard_worlds or -(-n // self.workers)
         s = -(-s // self.align) * self.align
         return max(1, min(s, chunk, n))
 
@@ -219,7 +224,8 @@ class ShardedEvaluate:
                 lo, hi = max(a, c * B), min(b, (c + 1) * B)
                 groups.append((lo - a, hi - a, lo == c * B and hi == min((c + 1) * B, N)))
                 cs.append(c)
-            tasks.append((env_cfg, lp[a:b], K[a:b], seed + a, S, groups, record))
+            size = b - a if b == N and B == N else S  # the unsharded batch ends here unpadded: so does this one
+            tasks.append((env_cfg, lp[a:b], K[a:b], seed + a, size, groups, record))
             layout.append(cs)
 
         def on_done(i: int, r: dict) -> None:

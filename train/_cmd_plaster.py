@@ -35,7 +35,14 @@ def _run_config():
     return _x().PlasterRunConfig
 
 
-@command("plaster run", _run_config, add_arguments=_quick)
+def _run_args(p) -> None:
+    from ._scale import add_scale_arguments
+
+    _quick(p)
+    add_scale_arguments(p)
+
+
+@command("plaster run", _run_config, add_arguments=_run_args)
 def run(cfg: Any, ctx: RunContext) -> dict:
     """Run the modes; print the comparison table."""
     res = _x().run(cfg, ctx)

@@ -68,10 +68,10 @@ class ScaleOptions:
         """Raise ``ValueError`` naming the bad option."""
         if not isinstance(self.address, str) or not self.address.strip():
             raise ValueError(f"--scale {self.address!r}: expected local, auto or a Ray address (HOST:PORT)")
-        for name in ("workers", "shard_worlds"):
+        for name, flag in (("workers", "--scale-workers"), ("shard_worlds", "--scale-shard")):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
-                raise ValueError(f"--scale-{name.replace('_', '-')} {v!r}: expected an integer >= 0 (0 = auto)")
+                raise ValueError(f"{flag} {v!r}: expected an integer >= 0 (0 = auto)")
         if not isinstance(self.threads, int) or self.threads < 1:
             raise ValueError(f"--scale-threads {self.threads!r}: expected an integer >= 1")
 
@@ -97,7 +97,7 @@ def scale_options(options: dict[str, Any]) -> ScaleOptions | None:
         address=str(options["scale"]),
         workers=int(options.get("scale_workers") or 0),
         shard_worlds=int(options.get("scale_shard") or 0),
-        threads=int(options.get("scale_threads") or 1),
+        threads=int(1 if options.get("scale_threads") is None else options["scale_threads"]),
     )
     s.validate()
     return s

@@ -116,9 +116,12 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
         cell = dataclasses.replace(cell, duration_s=2.0, step_time_s=(1.2, 1.2))
         worlds = min(worlds, 2)
     out: dict[str, Any] = {}
-    for mode in cfg.modes:
-        bar = lambda it, m=mode: tqdm(it, desc=f"plaster {m}", disable=ctx.json)  # noqa: E731
-        out[mode] = simulate(_mode_cell(cell, mode), worlds, cfg.seed, ctx.device, cfg.checkpoint, cfg.graph, bar)
+    from .._shard_plaster import plaster_simulate  # --scale: the worlds in shards on Ray actors (same numbers)
+
+    with plaster_simulate(ctx, cfg.checkpoint, cfg.graph, simulate) as sim:
+        for mode in cfg.modes:
+            bar = lambda it, m=mode: tqdm(it, desc=f"plaster {m}", disable=ctx.json)  # noqa: E731
+            out[mode] = sim(_mode_cell(cell, mode), worlds, cfg.seed, ctx.device, cfg.checkpoint, cfg.graph, bar)
     metrics: dict[str, Any] = {m: out[m]["summary"] for m in out}
     rows: list[Row] = []
     closed = next((m for m in ("cnn", "oracle", "truth") if m in out), None)

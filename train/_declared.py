@@ -18,6 +18,7 @@ GROUPS: dict[str, str] = {
     "bench": "side-by-side performance runs",
     "reproduce": "reproduce the thesis' tables and figures",
     "pbd": "programming by demonstration: pen calibration, workspace sketching, localization",
+    "sweep": "hyperparameter sweeps over whole commands (Ray Tune + Optuna; the [scale] extra)",
 }
 
 # name: (module under train/, one-line help); `cfw reproduce NAME` rows come from train.experiments (declared()).
@@ -71,6 +72,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "safety calibrate-sensor": (
         "_cmd_sensor",
         "sensor extrinsics T_S,k from the robot's cloud at q0 (§5.1.1, Table 5.1)",
+    ),
+    "sweep run": (
+        "_cmd_sweep",
+        "Ray Tune + Optuna over a command's --set overrides, repeated over seeds; results table, best config",
     ),
     "train ppo": (
         "_cmd_train",

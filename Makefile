@@ -8,11 +8,12 @@ STAMP  := $(VENV)/.cfw-installed
 
 venv: $(STAMP)
 
-# (Re)install when pyproject.toml changes; editable so the checkout is what runs; every extra but `pbd` (open3d).
+# (Re)install when pyproject.toml changes; editable so the checkout is what runs; every extra but `pbd` (open3d):
+# `all` plus `scale` (Ray, Optuna: the scale-out tests run in CI too).
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[all,dev]'
+	$(PY) -m pip install -q -e '.[all,scale,dev]'
 	@touch $@
 
 demo: $(STAMP)

@@ -1,9 +1,9 @@
 """Data-parallel training of :func:`knife_net.train` with ``torch.distributed`` (DDP): the hook's helpers.
 
 Under ``torchrun`` (or any launcher that sets ``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``, ``MASTER_ADDR`` and
-``MASTER_PORT``, such as Ray Train's ``TorchTrainer``) :func:`setup` joins the process group — NCCL on CUDA, gloo on
-the CPU — and moves a CUDA run to ``cuda:LOCAL_RANK``. Without ``WORLD_SIZE`` (or with 1) everything here is a
-no-op and the single-process path is unchanged.
+``MASTER_PORT``) :func:`setup` joins the process group — NCCL on CUDA, gloo on the CPU — and moves a CUDA run to
+``cuda:LOCAL_RANK``; a group that the launcher initialized itself (Ray Train's ``TorchTrainer``) is used as it is.
+Without either (or with one rank) everything here is a no-op and the single-process path is unchanged.
 
 What :func:`knife_net.train` does with it (``batch_size`` stays the *global* batch):
 
@@ -64,6 +64,13 @@ def setup(device: torch.device) -> tuple[DistInfo, torch.device]:
     """
     import torch.distributed as dist
 
+    if dist.is_available() and dist.is_initialized():  # a launcher that made the group itself (Ray Train)
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local = int(os.environ.get("LOCAL_RANK") or rank)
+        if world > 1 and device.type == "cuda":
+            device = torch.device("cuda", local)
+            torch.cuda.set_device(device)
+        return DistInfo(rank, world, local), device
     env = {k: os.environ.get(k) for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     try:
         world = int(env["WORLD_SIZE"] or 1)
@@ -78,10 +85,9 @@ def setup(device: torch.device) -> tuple[DistInfo, torch.device]:
     if device.type == "cuda":
         device = torch.device("cuda", local)
         torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        backend = "nccl" if device.type == "cuda" else "gloo"
-        dist.init_process_group(backend, timeout=datetime.timedelta(minutes=60))
-        log.info("ddp: rank %d of %d (%s, %s)", rank, world, backend, device)
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    dist.init_process_group(backend, timeout=datetime.timedelta(minutes=60))
+    log.info("ddp: rank %d of %d (%s, %s)", rank, world, backend, device)
     return DistInfo(dist.get_rank(), dist.get_world_size(), local), device
 
 

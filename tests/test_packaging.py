@@ -106,8 +106,9 @@ print("ok")
     ("extras", "modules", "absent"),
     [
         (("safety",), ["cfw_learn", "cfw_learn.pbd", "safety_gpu", "controllers"], ["mujoco", "cv2", "matplotlib"]),
-        (("knife",), ["knife_net"], ["stable_baselines3", "rerun"]),
-        (("rl",), ["envs"], ["mujoco", "cv2"]),  # envs imports its SB3 adapter at import today
+        (("knife",), ["knife_net", "knife_net._ddp"], ["stable_baselines3", "rerun", "ray"]),
+        (("rl",), ["envs"], ["mujoco", "cv2", "ray"]),  # envs imports its SB3 adapter at import today
+        (("scale",), ["train._scale", "train._sweep", "ray.tune.search.optuna", "optuna"], ["mujoco", "cv2"]),
     ],
 )
 def test_imports_with_only_core_and_extras(extras, modules, absent, tmp_path):

@@ -2,12 +2,17 @@
 
 A thin layer on the one contact model of :mod:`controllers` (``ContactParams``, ``DiscreteLTI``, the
 adjusted model of Eq 3.35–3.37). The position-controlled arm moves its tcp ``x_r`` (along the contact
-normal, positive into the surface) after the commanded position ``x_cmd`` through the joint-servo lag;
-the tcp drives the sensor spring–damper ``K_s, b_s`` onto the environment mass ``m_e`` on its spring–damper
-``K_e, b_e`` (Eq 3.35). States ``[x_r, v_r, x_e, v_e]``::
+normal, positive into the surface) after the commanded position ``x_cmd`` through the joint-servo model
+(``cfg.servo.model()``, a :class:`controllers.ServoModel`); the tcp drives the sensor spring–damper ``K_s, b_s``
+onto the environment mass ``m_e`` on its spring–damper ``K_e, b_e`` (Eq 3.35). States
+``[servo states (x_r, v_r, …), x_e, v_e]``::
 
-    ẍ_r = ω² (x_cmd − x_r) − 2 ζ ω ẋ_r                                   (servo, PT2)
+    ẍ_r = ω² (x_cmd − x_r) − 2 ζ ω ẋ_r                                   (servo, PT2 preset)
     m_e ẍ_e = −K_e x_e − b_e ẋ_e + K_s (x_r − x_e) + b_s (ẋ_r − ẋ_e)      (Eq 3.35)
+
+With a Table 6.2 preset (``"rsi"`` servo) the servo states are the joint model of Eq 6.7 ``[x_r, v_r, v̇_r]``,
+driven by the RSI PD of Eq 6.14: at the start of each cycle it samples the reference (the start of the
+interpolation, the command of two cycles ago), and its output is held over the cycle (exact ZOH).
 
 The sensor reads its spring, ``F_s = K_s (x_r − x_e)`` (Eq 3.31; the contact force reported everywhere), so
 ``F_s / x_cmd`` is exactly the adjusted model's ``−F_s/X_r`` of :func:`controllers.adjusted_transfer_functions`
@@ -35,7 +40,7 @@ import numpy as np
 import torch
 
 from cfw_learn import mv
-from controllers import ContactParams, DiscreteLTI, StateSpace
+from controllers import ContactParams, DiscreteLTI, ServoModel, StateSpace
 
 from ._config import ContactEnvConfig
 
@@ -64,38 +69,52 @@ def contact_params(cfg: ContactEnvConfig, env_stiffness) -> ContactParams:
     )
 
 
-def plant_state_space(p: ContactParams, servo_omega: float, servo_zeta: float, contact: bool = True) -> StateSpace:
-    """Continuous state space of servo + sensor + environment, input ``x_cmd``.
+def plant_state_space(p: ContactParams, servo: ServoModel, contact: bool = True) -> StateSpace:
+    """Continuous state space of servo + sensor + environment.
 
     Args:
         p: Sensor/environment parameters (batch shape ``S``); the robot fields are ignored.
-        servo_omega: Servo bandwidth ``ω`` (rad/s).
-        servo_zeta: Servo damping ratio ``ζ``.
+        servo: The joint-servo model (``pt2``: input ``x_cmd``; ``rsi``: input the held PD output).
         contact: In contact (``c = 1``) or free (``c = 0``).
 
     Returns:
-        :class:`controllers.StateSpace` with states ``[x_r, v_r, x_e, v_e]``, outputs ``[x_r, x_e, F_s]``
-        (``F_s = c K_s (x_r − x_e)``), ``A (*S, 4, 4)``, ``B (*S, 4, 1)``, ``C (*S, 3, 4)``.
+        :class:`controllers.StateSpace` with states ``[servo states, x_e, v_e]`` (the servo's first two are
+        ``x_r, v_r``), outputs ``[x_r, x_e, F_s]`` (``F_s = c K_s (x_r − x_e)``); ``n = servo.n_states + 2``.
     """
+    if servo.kind not in ("pt2", "rsi") or servo.batch_shape != ():
+        raise ValueError(f"servo = {servo.label!r}: expected one unbatched 'pt2' or 'rsi' ServoModel")
     shape = p.batch_shape
     c = 1.0 if contact else 0.0
-    A = np.zeros((*shape, 4, 4))
-    B = np.zeros((*shape, 4, 1))
-    A[..., 0, 1] = 1.0
-    A[..., 1, 0] = -(servo_omega**2)
-    A[..., 1, 1] = -2.0 * servo_zeta * servo_omega
-    B[..., 1, 0] = servo_omega**2
-    A[..., 2, 3] = 1.0
-    A[..., 3, 0] = c * p.K_s / p.m_e
-    A[..., 3, 1] = c * p.b_s / p.m_e
-    A[..., 3, 2] = -(p.K_e + c * p.K_s) / p.m_e
-    A[..., 3, 3] = -(p.b_e + c * p.b_s) / p.m_e
-    C = np.zeros((*shape, 3, 4))
+    As, Bs, _ = servo.state_space()
+    ns = As.shape[-1]
+    n = ns + 2
+    ie, iv = ns, ns + 1
+    A = np.zeros((*shape, n, n))
+    B = np.zeros((*shape, n, 1))
+    A[..., :ns, :ns] = As
+    B[..., :ns, :] = Bs
+    A[..., ie, iv] = 1.0
+    A[..., iv, 0] = c * p.K_s / p.m_e
+    A[..., iv, 1] = c * p.b_s / p.m_e
+    A[..., iv, ie] = -(p.K_e + c * p.K_s) / p.m_e
+    A[..., iv, iv] = -(p.b_e + c * p.b_s) / p.m_e
+    C = np.zeros((*shape, 3, n))
     C[..., 0, 0] = 1.0
-    C[..., 1, 2] = 1.0
+    C[..., 1, ie] = 1.0
     C[..., 2, 0] = c * p.K_s
-    C[..., 2, 2] = -c * p.K_s
+    C[..., 2, ie] = -c * p.K_s
     return StateSpace(A, B, C, np.zeros((*shape, 3, 1)))
+
+
+def _discretize(cfg: ContactEnvConfig, K: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(Φ (S, n, n), [Γ1, Γ2] (S, 2, n))`` of the plant at the sample time ``h``.
+
+    FOH for a PT2 (the interpolated command), ZOH for an RSI servo (its PD output is held; ``Γ2 = 0``).
+    """
+    servo = cfg.servo.model()
+    hold = "zoh" if servo.kind == "rsi" else "foh"
+    lti = DiscreteLTI(plant_state_space(contact_params(cfg, K), servo), h, hold)
+    return lti.Phi, np.stack([lti.G1[..., 0], lti.G2[..., 0]], -2)
 
 
 N_LEVELS = 2048
@@ -108,9 +127,8 @@ def _table(key: tuple, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cfg = ContactEnvConfig.from_dict({k: dict(v) for k, v in key})
     lo, hi = cfg.environment.stiffness
     K = np.geomspace(lo, hi, N_LEVELS) if hi > lo else np.array([lo])
-    sv = cfg.servo
-    lti = DiscreteLTI(plant_state_space(contact_params(cfg, K), sv.omega, sv.zeta), h, "foh")
-    return K, lti.Phi, np.stack([lti.G1[..., 0], lti.G2[..., 0]], -2)
+    Phi, G = _discretize(cfg, K, h)
+    return K, Phi, G
 
 
 class AnalyticPlant:
@@ -131,10 +149,17 @@ class AnalyticPlant:
         self.n_sub = cfg.substeps
         self.h = cfg.cycle / self.n_sub
         tk = {"dtype": dtype, "device": device}
-        self.Phi = torch.zeros(n_envs, 4, 4, **tk)
-        self.G = torch.zeros(n_envs, 2, 4, **tk)  # FOH: [Γ1, Γ2]
-        self.x = torch.zeros(n_envs, 4, **tk)
+        servo = cfg.servo.model()
+        self.ns = servo.n_states  # the servo states come first; then x_e, v_e
+        n = self.ns + 2
+        self.rsi = servo.kind == "rsi"
+        a0, a1 = servo.pd_coefficients(cfg.cycle) if self.rsi else (0.0, 0.0)
+        self._pd = (float(a0), float(a1))
+        self.Phi = torch.zeros(n_envs, n, n, **tk)
+        self.G = torch.zeros(n_envs, 2, n, **tk)  # [Γ1, Γ2] (Γ2 = 0 for the held RSI output)
+        self.x = torch.zeros(n_envs, n, **tk)
         self.u_prev = torch.zeros(n_envs, **tk)
+        self.e_prev = torch.zeros(n_envs, **tk)  # RSI PD: the error of the previous cycle
         self.K_s = float(cfg.sensor.stiffness)
         self.K_e = torch.zeros(n_envs, **tk)
         key = (
@@ -166,10 +191,8 @@ class AnalyticPlant:
             return
         ids, env_stiffness = ids[new], env_stiffness[new]
         Ke = env_stiffness.detach().cpu().numpy().astype(float)
-        sv = self.cfg.servo
-        lti = DiscreteLTI(plant_state_space(contact_params(self.cfg, Ke), sv.omega, sv.zeta), self.h, "foh")
-        self.Phi[ids] = torch.as_tensor(lti.Phi, dtype=self.dtype).to(self.device)
-        G = np.stack([lti.G1[..., 0], lti.G2[..., 0]], -2)
+        Phi, G = _discretize(self.cfg, Ke, self.h)
+        self.Phi[ids] = torch.as_tensor(Phi, dtype=self.dtype).to(self.device)
         self.G[ids] = torch.as_tensor(G, dtype=self.dtype).to(self.device)
         self.K_e[ids] = env_stiffness.to(self.dtype)
 
@@ -177,10 +200,12 @@ class AnalyticPlant:
         """Worlds in ``mask`` start at rest, touching the surface with zero force."""
         self.x.masked_fill_(mask[:, None], 0.0)
         self.u_prev.masked_fill_(mask, 0.0)
+        self.e_prev.masked_fill_(mask, 0.0)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Named views of the state (metres, m/s)."""
-        return {"x_r": self.x[:, 0], "v_r": self.x[:, 1], "x_e": self.x[:, 2], "v_e": self.x[:, 3]}
+        ie = self.ns
+        return {"x_r": self.x[:, 0], "v_r": self.x[:, 1], "x_e": self.x[:, ie], "v_e": self.x[:, ie + 1]}
 
     @staticmethod
     def normal_force(samples: torch.Tensor) -> torch.Tensor:
@@ -195,8 +220,9 @@ class AnalyticPlant:
     def step(self, x_cmd: torch.Tensor, out: torch.Tensor, ctrl_state=None) -> None:
         """Advance one control cycle; write the force samples into ``out (B, n_sub, 1)``.
 
-        The servo input moves linearly from the previous command to ``x_cmd`` over the cycle (the RSI fine
-        interpolation; exact first-order hold at the sensor samples).
+        PT2: the servo input moves linearly from the previous command to ``x_cmd`` over the cycle (the RSI fine
+        interpolation; exact first-order hold at the sensor samples). RSI servo: its PD samples the reference at
+        the start of the cycle (the previous command) and its output is held over the cycle.
 
         Args:
             x_cmd: Commanded tcp position along the normal, relative to the initial surface (m) ``(B,)``.
@@ -204,12 +230,20 @@ class AnalyticPlant:
             ctrl_state: Unused (the 6-DOF plant reads the joint command from it).
         """
         x, n = self.x, self.n_sub
-        du = ((x_cmd - self.u_prev) / n)[:, None]
         G1, G2 = self.G[:, 0], self.G[:, 1]
+        if self.rsi:  # u_k = a0 e_k + a1 e_{k−1}, e_k = r(t_k) − x_r(t_k), held over the cycle
+            e = self.u_prev - x[:, 0]
+            u_hold = (self._pd[0] * e + self._pd[1] * self.e_prev)[:, None]
+            self.e_prev.copy_(e)
+        du = ((x_cmd - self.u_prev) / n)[:, None]
+        ie = self.ns
         for j in range(n):
-            u = self.u_prev[:, None] + j * du
-            x = mv(self.Phi, x) + G1 * u + G2 * du
-            out[:, j, 0] = self.K_s * (x[:, 0] - x[:, 2])
+            if self.rsi:
+                x = mv(self.Phi, x) + G1 * u_hold
+            else:
+                u = self.u_prev[:, None] + j * du
+                x = mv(self.Phi, x) + G1 * u + G2 * du
+            out[:, j, 0] = self.K_s * (x[:, 0] - x[:, ie])
         self.x.copy_(x)
         self.u_prev.copy_(x_cmd)
 

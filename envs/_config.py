@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from cfw_learn import TOOLS, Config, check
 from controllers import ComplianceConfig
 
 __all__ = [
     "PARAM_NAMES",
+    "SERVO_PRESETS",
     "ContactEnvConfig",
     "EnvironmentConfig",
     "ImpedanceBounds",
@@ -86,26 +88,50 @@ class SensorConfig(Config):
         check(isinstance(self.order, int) and 1 <= self.order <= 8, "sensor.order", self.order, "an integer 1..8")
 
 
+SERVO_PRESETS = ("pt2", "A2", "A3", "A5")
+"""``ServoConfig.preset``: the PT2 of ``omega``/``zeta``, or a Table 6.2 joint loop with its designed RSI PD."""
+
+
 @dataclass
 class ServoConfig(Config):
-    """Joint-servo lag of the position-controlled arm along the normal (analytic plant): a PT2.
+    """Joint-servo lag of the position-controlled arm (both plants): one :class:`controllers.ServoModel`.
 
     The command computed in cycle ``k`` is interpolated linearly over cycle ``k + 1`` (the RSI transport
-    delay and fine interpolation); the tcp follows the interpolated command through
-    ``ω² / (s² + 2 ζ ω s + ω²)``.
+    delay and fine interpolation); the joints follow it through the servo model. With equal closed-loop
+    dynamics of the joints the tcp follows the same model (Eq 6.9–6.12), so one model serves the normal axis
+    of the analytic plant, every joint of the MuJoCo plant and the sampled loop model of the tuner.
 
     Attributes:
-        omega: Servo bandwidth ``ω`` (rad/s).
-        zeta: Servo damping ratio.
+        preset: ``"pt2"`` — ``ω² / (s² + 2 ζ ω s + ω²)`` of the interpolated command (``omega``, ``zeta``);
+            ``"A2"``, ``"A3"``, ``"A5"`` — the identified Table 6.2 joint (Eq 6.7) closed by the RSI PD
+            (Eq 6.14) designed to the thesis's targets (``controllers.ServoModel.table_6_2(joint)``: A3/A5
+            t_1% 120 ms, A2 180 ms); the PD samples the command at the start of each cycle and holds its output.
+        omega: PT2 bandwidth ``ω`` (rad/s; ``preset="pt2"`` only).
+        zeta: PT2 damping ratio (``preset="pt2"`` only).
     """
 
+    preset: str = "pt2"
     omega: float = 2.0 * math.pi * 20.0
     zeta: float = 0.9
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
+        check(self.preset in SERVO_PRESETS, "servo.preset", self.preset, f"one of {SERVO_PRESETS}")
         _pos("servo.omega", self.omega)
         _pos("servo.zeta", self.zeta)
+
+    def model(self):
+        """The :class:`controllers.ServoModel` of this config (one per preset; cached per value)."""
+        return _servo_model(self.preset, float(self.omega), float(self.zeta))
+
+
+@lru_cache(maxsize=32)
+def _servo_model(preset: str, omega: float, zeta: float):
+    from controllers import ServoModel
+
+    if preset == "pt2":
+        return ServoModel.pt2(omega, zeta, label=f"PT2 {omega / (2 * math.pi):.3g} Hz, ζ {zeta:.3g}")
+    return ServoModel.table_6_2(preset, "designed")
 
 
 @dataclass
@@ -298,7 +324,7 @@ class ContactEnvConfig(Config):
         autoreset_mode: Vector env: ``"next_step"`` (gymnasium's default, which its ``NormalizeObservation``
             requires) or ``"same_step"`` (final obs in ``info``; the SB3 adapter's).
         sensor: F/T sensor model.
-        servo: Joint-servo lag (analytic plant).
+        servo: Joint-servo model (both plants).
         environment: Environment stiffness range and its mass/damping.
         reward: Reward weights and limits.
         bounds: Action → parameter ranges.

@@ -3,7 +3,7 @@
 The env steps the one :class:`~controllers.ComplianceController` every cycle against the analytic plant.
 Along the contact normal (tool z, the force-controlled axis) that is exactly the ``"adjusted"`` loop of
 :mod:`controllers._sampled_loop`: the controller's net force, PD and virtual-mass integration; its command
-interpolated over the next cycle (``delay=1``, ``hold="linear"``); the PT2 servo of ``cfg.servo``; the sensor
+interpolated over the next cycle (``delay=1``, ``hold="linear"``); the servo model of ``cfg.servo``; the sensor
 and environment of the plant; the sensor low-pass at the sensor rate. This module only maps a
 :class:`ContactEnvConfig` and a :class:`LoopCase` onto that model — one implementation, in ``controllers``.
 Tests compare the resulting ``K_f,max`` and step responses with the simulated env.
@@ -19,7 +19,6 @@ import numpy as np
 from controllers import (
     ContactParams,
     SampledLoop,
-    ServoModel,
     sampled_gain_margin,
     sampled_loop_matrices,
     sampled_poles,
@@ -63,7 +62,7 @@ def loop_params(cfg: ContactEnvConfig, cases: list[LoopCase]) -> tuple[ContactPa
     )  # fmt: skip
     loop = SampledLoop.for_controller(
         cfg.controller,
-        servo=ServoModel.pt2(cfg.servo.omega, cfg.servo.zeta),
+        servo=cfg.servo.model(),
         delay=1,
         hold="linear",
         substeps=cfg.substeps,

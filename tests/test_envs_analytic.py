@@ -39,7 +39,7 @@ def test_plant_equals_servo_times_adjusted_model():
     cfg = ContactEnvConfig()
     K = np.array([1e3, 4e3, 1e5, 1e7])
     p = contact_params(cfg, K)
-    ss = plant_state_space(p, cfg.servo.omega, cfg.servo.zeta)
+    ss = plant_state_space(p, cfg.servo.model())
     adj = ctl.adjusted_transfer_functions(p)["F_s"]
     w = np.geomspace(1.0, 2e4, 40)
     s = 1j * w
@@ -58,11 +58,14 @@ CASES = [
 ]
 
 
-def test_env_trajectory_equals_linear_loop_model():
+@pytest.mark.parametrize("preset", ["pt2", "A3"])
+def test_env_trajectory_equals_linear_loop_model(preset):
     cfg = _quiet(episode_seconds=0.4)
+    cfg.servo.preset = preset  # the PT2 (FOH of the interpolated command) and a Table 6.2 RSI loop (ZOH PD)
     m = evaluate_params(cfg, np.array([_lp(c) for c in CASES]), [c.env_stiffness for c in CASES], record=True)
     for i, c in enumerate(CASES):
         ref = loop_step_response(cfg, c, 20.0, cfg.max_steps)
+        assert np.max(np.abs(ref)) < 40.0, (preset, c)  # a bounded response: agreement is not two divergences
         # The 6-DOF controller (forward dynamics with 1 g links) vs the 1-DOF model of its normal axis.
         np.testing.assert_allclose(m["force"][i], ref, rtol=0, atol=2e-3 * 20.0, err_msg=f"case {c}")
 

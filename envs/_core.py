@@ -108,9 +108,9 @@ class ContactBatch:
         self.latched = zb()
         self.F_meas = torch.zeros(B, self.C, **tk)
         self.F_true, self.F_prev, self.v_n, self.path_err = z(), z(), z(), z()
-        self.contact_seen, self.ended = zb(), zb()
+        self.contact_seen, self.ended, self.half_seen = zb(), zb(), zb()
         self.peak, self.ss_sum, self.ret = z(), z(), z()
-        self.dev_mid, self.dev_end, self.f_min = z(), z(), z()
+        self.dev_mid, self.dev_end, self.f_min, self.f_dip = z(), z(), z(), z()
         self.last_out, self.ss_n, self.losses, self.invalid = zi(), zi(), zi(), zi()
         self.last_out_tight = zi()
         self.unstable = zb()
@@ -216,7 +216,8 @@ class ContactBatch:
         for t in (self.t, self.last_out, self.last_out_tight, self.ss_n, self.losses, self.invalid):
             t.masked_fill_(m, 0)
         self.f_min.masked_fill_(m, math.inf)
-        for t in (self.latched, self.contact_seen, self.ended, self.unstable):
+        self.f_dip.masked_fill_(m, math.inf)
+        for t in (self.latched, self.contact_seen, self.ended, self.unstable, self.half_seen):
             t.masked_fill_(m, False)
         self.log_params.copy_(torch.where(m[:, None], 0.5 * (self.space.lo + self.space.hi), self.log_params))
         return self.observation()
@@ -325,6 +326,11 @@ class ContactBatch:
         F_lo = F.amin(1)
         lost = self.contact_seen & (F_lo <= 0.0)
         self.f_min.copy_(torch.where(self.contact_seen, torch.minimum(self.f_min, F_lo), self.f_min))
+        # impact dip: the smallest sample after the force first reached half the target (that sample included)
+        half = F > (0.5 * self.F_target)[:, None]
+        after = self.half_seen[:, None] | (torch.cumsum(half.to(torch.int32), 1) > 0)
+        self.f_dip.copy_(torch.minimum(self.f_dip, torch.where(after, F, math.inf).amin(1)))
+        self.half_seen |= half.any(1)
         unstable = (
             (F.amax(1) > rw.force_limit)
             | (self.v_n.abs() > rw.velocity_limit)
@@ -446,7 +452,9 @@ class ContactBatch:
         ``contact_losses`` (cycles without contact after the first contact), ``unstable`` (terminated),
         ``growing`` (the deviation from the target over the last 20 % exceeds that over 40–60 % and 5 % of the
         target: an oscillation that has not decayed), ``min_force`` (smallest contact force after the first
-        contact, N; ``inf`` before it), ``return``, ``steps``.
+        contact, N; ``inf`` before it), ``impact_dip`` (smallest contact force after the force first reached half
+        the target, as a fraction of the target; ``inf`` before that: how far the force falls back after the
+        impact), ``return``, ``steps``.
         """
         cfg = self.cfg
         ss = (self.ss_sum / self.ss_n.clamp_min(1)) - self.F_target
@@ -462,6 +470,7 @@ class ContactBatch:
             "unstable": self.unstable,
             "growing": (self.dev_end > self.dev_mid) & (self.dev_end > 0.05 * self.F_target),
             "min_force": self.f_min,
+            "impact_dip": self.f_dip / self.F_target,
             "return": self.ret,
             "steps": self.t,
             "env_stiffness": self.env_stiffness,

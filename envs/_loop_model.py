@@ -19,6 +19,7 @@ import numpy as np
 from controllers import (
     ContactParams,
     SampledLoop,
+    ke_max,
     sampled_gain_margin,
     sampled_loop_matrices,
     sampled_poles,
@@ -29,11 +30,15 @@ from ._config import ContactEnvConfig
 
 __all__ = [
     "LoopCase",
+    "gain_margins",
+    "loop_ke_max",
     "loop_matrices",
     "loop_params",
     "loop_poles",
     "loop_step_response",
+    "loop_step_responses",
     "predicted_stable",
+    "spectral_radius",
     "sampled_kf_max",
     "stable_intervals",
 ]
@@ -127,3 +132,51 @@ def loop_step_response(cfg: ContactEnvConfig, case: LoopCase, force: float, step
     """Contact force ``(steps,)`` of the linear loop after a step of ``F_d`` at ``t = 0`` (samples at ``t_{k+1}``)."""
     p, loop, kp = loop_params(cfg, [case])
     return sampled_step_response(p, loop, kp, force, steps)[0]
+
+
+def loop_step_responses(cfg: ContactEnvConfig, cases: list[LoopCase], force: float, steps: int) -> np.ndarray:
+    """:func:`loop_step_response` of many cases at once, ``(len(cases), steps)``."""
+    p, loop, kp = loop_params(cfg, cases)
+    return sampled_step_response(p, loop, kp, force, steps)
+
+
+def spectral_radius(cfg: ContactEnvConfig, cases: list[LoopCase], factors=(1.0,)) -> np.ndarray:
+    """Spectral radius ``(len(cases), len(factors))`` of each case's loop at ``k_p × factor`` (``< 1``: stable)."""
+    f = np.asarray(factors, float).reshape(1, -1)
+    p, loop, kp = loop_params(cfg, cases)
+    fields = ("m_r", "K_r", "b_r", "m_s", "K_s", "b_s", "m_e", "K_e", "b_e", "b_1")
+    p2 = ContactParams(**{k: np.broadcast_to(getattr(p, k), kp.shape)[:, None] for k in fields})
+    loop2 = loop.replace(kd=np.asarray(loop.kd)[:, None])
+    z = sampled_poles(p2, loop2, kp[:, None] * f)
+    return np.abs(z).max(-1)
+
+
+def gain_margins(cfg: ContactEnvConfig, cases: list[LoopCase]) -> dict[str, np.ndarray]:
+    """The stable ``k_p`` interval around each case's own ``k_p`` and the gain margin it leaves.
+
+    Returns:
+        ``{"stable", "kf_lo", "kf_hi", "gain_margin"}`` ``(len(cases),)``: whether ``k_p`` is in a stable interval
+        ``[kf_lo, kf_hi)`` (``0``/``0`` where not), and ``min(kf_hi / k_p, k_p / kf_lo)`` — the factor the loop
+        gain may change by either way before the loop goes unstable (``20 log10`` of it is the margin in dB).
+    """
+    ivs = stable_intervals(cfg, cases)
+    kp = np.array([c.kp for c in cases], float)
+    lo = np.zeros(len(cases))
+    hi = np.zeros(len(cases))
+    for i, (c, iv) in enumerate(zip(cases, ivs, strict=True)):
+        for a, b in iv:
+            if a <= c.kp < b:
+                lo[i], hi[i] = a, b
+    ok = hi > 0
+    with np.errstate(divide="ignore"):
+        gm = np.where(ok, np.minimum(hi / kp, np.where(lo > 0, kp / np.where(lo > 0, lo, 1.0), np.inf)), 0.0)
+    return {"stable": ok, "kf_lo": lo, "kf_hi": hi, "gain_margin": gm}
+
+
+def loop_ke_max(cfg: ContactEnvConfig, cases: list[LoopCase]) -> np.ndarray:
+    """Largest environment stiffness (N/m) up to which each case's loop stays stable (from 10 N/m up).
+
+    The environment damping ratio stays ``cfg.environment.damping_ratio``; ``inf`` where stable up to 1e10 N/m.
+    """
+    p, loop, kp = loop_params(cfg, cases)
+    return np.asarray(ke_max(p, loop, kp, env_zeta=cfg.environment.damping_ratio))

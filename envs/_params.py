@@ -3,17 +3,30 @@
 The action is ``(B, 5)`` in ``[-1, 1]``: ``[stiffness, damping_ratio, mass, kp, kd]`` of the normal (tool z,
 force-controlled) axis, each mapped linearly onto ``[lo, hi]`` of its ``log10`` (:class:`ImpedanceBounds`).
 The lateral and rotational axes keep the fixed impedance of :class:`LateralConfig`.
+
+**Identifiable parameters.** With force substitution the spring along ``F_d`` is removed, so along the normal
+the controller computes ``m ẍ = k_p (F_d − F_s − b ẋ) + k_d Δ(·)/T``: the loop depends on three numbers only,
+:data:`IDENTIFIABLE_NAMES` — the damping ``b = 2 ζ sqrt(K_r m)`` (N·s/m), the effective mass ``M = m / k_p``
+(kg) and the derivative time ``T_d = k_d / k_p`` (s). :func:`identifiable_params` maps the five onto them,
+:func:`from_identifiable` back (one representative of each class: ``k_p = 1`` and ``ζ = 1`` where the bounds
+allow, the virtual mass at least ``min_mass``; the tuner searches this space).
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ._config import PARAM_NAMES, ImpedanceBounds, LateralConfig
 
-__all__ = ["ImpedanceSpace", "apply_gains"]
+__all__ = ["IDENTIFIABLE_NAMES", "ImpedanceSpace", "apply_gains", "from_identifiable", "identifiable_params"]
+
+IDENTIFIABLE_NAMES = ("damping", "eff_mass", "deriv_time")
+"""``log10`` of ``b`` (N·s/m), ``M = m / k_p`` (kg), ``T_d = k_d / k_p`` (s): what the normal loop depends on."""
+
+_LOG2 = math.log10(2.0)
 
 
 class ImpedanceSpace:
@@ -106,3 +119,52 @@ def apply_gains(ctrl, phys: dict[str, torch.Tensor], lateral: LateralConfig) -> 
     kd[:, 2] = phys["kd"]
     kd[:, 3:] = 0.0
     ctrl.mass.copy_(m)
+
+
+def identifiable_params(log_params) -> np.ndarray:
+    """``log10 [b, M, T_d]`` ``(N, 3)`` of ``log10`` parameters ``(N, 5)`` (:data:`PARAM_NAMES` order)."""
+    lp = np.atleast_2d(np.asarray(log_params, float))
+    if lp.ndim != 2 or lp.shape[1] != len(PARAM_NAMES):
+        raise ValueError(f"log_params has shape {lp.shape}: expected (N, {len(PARAM_NAMES)}) for {PARAM_NAMES}")
+    lk, lz, lm, lkp, lkd = lp.T
+    return np.stack([_LOG2 + lz + 0.5 * (lk + lm), lm - lkp, lkd - lkp], -1)
+
+
+def from_identifiable(ident, bounds: ImpedanceBounds, min_mass: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """One set of the five ``log10`` parameters per identifiable set ``log10 [b, M, T_d]`` ``(N, 3)``.
+
+    The representative: virtual mass ``m = M`` with ``k_p = 1`` where ``m`` may be that, else ``m`` at its nearest
+    bound (``max(min_mass, 10**bounds.mass[0])`` … ``10**bounds.mass[1]``) and ``k_p = m / M``; ``k_d = T_d k_p``;
+    ``ζ = 1`` and ``K_r = b² / (4 m)`` where ``K_r`` is within its bounds, else ``K_r`` at the bound and ``ζ`` from
+    ``b``. Values beyond what the bounds can represent are clipped.
+
+    Args:
+        ident: ``(N, 3)`` finite ``log10 [b, M, T_d]``.
+        bounds: The env's parameter bounds.
+        min_mass: Smallest virtual mass (kg), well above the virtual model's parasitic link masses.
+
+    Returns:
+        ``(log_params (N, 5), exact (N,))``; ``exact`` is False where clipping changed ``b``, ``M`` or ``T_d``
+        (``T_d`` is only compared above ``10**bounds.kd[0]``, the floor that stands for "no derivative").
+
+    Raises:
+        ValueError: bad shape or non-finite values, or ``min_mass`` not a number > 0.
+    """
+    x = np.atleast_2d(np.asarray(ident, float))
+    if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.isfinite(x)):
+        raise ValueError(f"ident = {ident!r}: expected (N, 3) finite log10 values of {IDENTIFIABLE_NAMES}")
+    if not (isinstance(min_mass, int | float) and math.isfinite(min_mass) and min_mass > 0):
+        raise ValueError(f"min_mass = {min_mass!r}: expected a virtual mass > 0 kg")
+    lb, lM, lT = x.T
+    m_lo = max(math.log10(min_mass), bounds.mass[0])
+    lm = np.clip(lM, m_lo, bounds.mass[1])
+    lkp = np.clip(lm - lM, *bounds.kp)
+    lkd = np.clip(lT + lkp, *bounds.kd)
+    lk = np.clip(2.0 * (lb - _LOG2) - lm, *bounds.stiffness)
+    lz = np.clip(lb - _LOG2 - 0.5 * (lk + lm), *bounds.damping_ratio)
+    lk = np.clip(2.0 * (lb - _LOG2 - lz) - lm, *bounds.stiffness)
+    lp = np.stack([lk, lz, lm, lkp, lkd], -1)
+    back = identifiable_params(lp)
+    ok_T = np.where(lT + lkp > bounds.kd[0] + 1e-9, np.abs(back[:, 2] - lT) < 1e-9, back[:, 2] <= lT + 1e-9)
+    exact = (np.abs(back[:, :2] - x[:, :2]) < 1e-9).all(-1) & ok_T
+    return lp, exact

@@ -52,11 +52,17 @@ def test_tune_impedance_outputs_and_verdicts(tune_run):
     assert [r["env_stiffness"] for r in rows] == [1e4, 1e6]
     tc = _tiny()
     for r in rows:
-        w = r["metrics_worst_of_seeds"]
+        w, lm = r["metrics_worst_of_seeds"], r["loop_model"]
         # the verdict is recomputed from the reported numbers, not taken on trust
         ok = (not w["unstable"] and w["overshoot"] <= tc.spec_overshoot and w["settling_time"] <= tc.spec_settling
-              and w["steady_state_error"] <= tc.spec_ss_error and w["contact_losses"] == 0)  # fmt: skip
+              and w["steady_state_error"] <= tc.spec_ss_error and w["contact_losses"] == 0
+              and w["impact_dip"] >= tc.spec_dip and lm["stable"] and lm["gain_margin_db"] >= 6.0)  # fmt: skip
         assert r["meets_spec"] == ok and (r["fails"] == []) == ok
+        # the gain margin is the stable k_p interval around the operating gain, in dB
+        kp = r["params"]["kp"]
+        gm = min(lm["kf_hi"] / kp, kp / lm["kf_lo"] if lm["kf_lo"] > 0 else np.inf)
+        assert lm["gain_margin_db"] == pytest.approx(20 * np.log10(gm), rel=1e-9)
+        assert lm["kf_lo"] <= kp < lm["kf_hi"] and r["params"]["mass"] >= tc.min_mass - 1e-12
         assert r["params"]["damping"] == pytest.approx(
             2 * r["params"]["damping_ratio"] * np.sqrt(r["params"]["stiffness"] * r["params"]["mass"])
         )
@@ -64,10 +70,10 @@ def test_tune_impedance_outputs_and_verdicts(tune_run):
     h = np.asarray(res["tune"]["history"])
     assert np.all(np.diff(h, axis=0) <= 1e-12)
     table = (ctx.out / "results.md").read_text()
-    assert table.count("\n| 1e+0") == 2
+    assert table.count("\n| 1e+0") == 4  # the engineer's table and the env's parameters
     smap = res["stability_map"]
     assert np.asarray(smap["simulated"]).shape == (4, 4)
-    assert 0.0 <= smap["agreement"] <= 1.0
+    assert smap["agreement_stable_vs_unstable"] >= 0.9, smap
 
 
 def test_reevaluating_the_best_parameters_reproduces_the_reported_metrics(tune_run):
@@ -128,7 +134,9 @@ def test_bench_envs_quick(tmp_path):
     m = bench_envs(BenchEnvsConfig(quick=True), ctx)
     names = [r["row"] for r in m["rows"]]
     assert names == ["analytic vector", "python loop", "mujoco vector", "mujoco C"]
-    assert all(r["env_steps_per_s"] > 0 for r in m["rows"])
+    for r in m["rows"]:  # every row ran, and its rate is worlds × cycles over its own timed seconds
+        assert "error" not in r, r
+        assert r["env_steps_per_s"] == pytest.approx(r["worlds"] * 3 / r["seconds"], rel=1e-9)
     assert json.loads((ctx.out / "bench_envs.json").read_text())["rows"][0]["worlds"] == 64
 
 
@@ -150,7 +158,7 @@ def test_demo_step_writes_the_map(tmp_path):
 
     r = envs.demo_step("cpu", tmp_path)
     assert (tmp_path / "tune_stability_map.png").read_bytes()[:8] == PNG
-    assert len(r["per_stiffness"]) == 3 and 0 <= r["map_agreement"] <= 1
+    assert len(r["per_stiffness"]) == 3 and r["map_agreement"] >= 0.8, r
 
 
 def test_tune_config_rejects_bad_values():

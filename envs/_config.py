@@ -20,6 +20,8 @@ __all__ = [
     "EnvironmentConfig",
     "ImpedanceBounds",
     "LateralConfig",
+    "MUJOCO_BACKENDS",
+    "MUJOCO_SERVOS",
     "MujocoConfig",
     "RewardConfig",
     "SensorConfig",
@@ -251,23 +253,39 @@ class LateralConfig(Config):
             _pos(f"lateral.{k}", getattr(self, k))
 
 
+MUJOCO_SERVOS = ("model", "actuators")
+MUJOCO_BACKENDS = ("warp", "c")
+
+
 @dataclass
 class MujocoConfig(Config):
-    """The ``mujoco`` plant: KR10 in MuJoCo Warp pressing a plate on a spring-loaded slide.
+    """The ``mujoco`` plant: the KR10 in MuJoCo pressing a plate on a spring-loaded slide (see docs/ENVS.md).
 
     Attributes:
-        timestep: Physics step (s); the control cycle must be an integer multiple.
+        servo: ``"model"`` — the joints follow the env's servo model (``ContactEnvConfig.servo``, as the analytic
+            plant) and a prescribed sphere at their tcp touches the plate through a contact matched to the sensor
+            (``K_s``, ``b_s``): the closed-loop-faithful plant; ``"actuators"`` — MuJoCo's position actuators track
+            the command (a compliant arm; needed for ``sensor="ft"``).
+        backend: ``"warp"`` (MuJoCo Warp, batched on the device) or ``"c"`` (the C ``mujoco`` package, one world at
+            a time on the host: the same MJCF and code path, for small CPU runs).
+        timestep: Physics step (s); a whole number of steps per sensor sample. With ``servo="model"``
+            ``timestep · sqrt((K_s + K_e,max) / plate_mass) <= 1`` (the contact is explicit in the step).
         plate_mass: Mass of the plate on the slide (kg).
-        servo_kp_scale: Factor on the MJCF position-servo stiffness (cfw_learn defaults).
-        contact_timeconst: MuJoCo ``solref`` time constant of the tool–plate contact (s), >= 2 timesteps.
-        nconmax: Contact buffer per world.
+        contact_impedance: ``servo="model"``: MuJoCo's constant contact impedance ``d`` (``solimp``); the contact
+            takes ~``d`` of the plate's own spring force on top of the sensor law, so keep it small.
+        servo_kp_scale: ``servo="actuators"``: factor on the MJCF position-servo stiffness (cfw_learn defaults).
+        contact_timeconst: ``servo="actuators"``: ``solref`` time constant of the tip–plate contact (s), >= 2 steps.
+        nconmax: Contact buffer per world (Warp).
         gravity: Gravity on (the tool weight then loads the ``ft`` sensor; ``contact`` is unaffected).
         sensor: ``"contact"`` (the tip–plate contact wrench: an F/T sensor with ideal tool weight and inertia
-            compensation) or ``"ft"`` (MuJoCo's wrist force/torque sensor, tool inertia included).
+            compensation) or ``"ft"`` (MuJoCo's wrist force/torque sensor, tool inertia included; actuators only).
     """
 
-    timestep: float = 0.001
+    servo: str = "model"
+    backend: str = "warp"
+    timestep: float = 0.00025
     plate_mass: float = 2.0
+    contact_impedance: float = 1e-3
     servo_kp_scale: float = 30.0
     contact_timeconst: float = 0.002
     nconmax: int = 8
@@ -276,9 +294,13 @@ class MujocoConfig(Config):
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
+        check(self.servo in MUJOCO_SERVOS, "mujoco.servo", self.servo, f"one of {MUJOCO_SERVOS}")
+        check(self.backend in MUJOCO_BACKENDS, "mujoco.backend", self.backend, f"one of {MUJOCO_BACKENDS}")
         _pos("mujoco.timestep", self.timestep)
         _pos("mujoco.plate_mass", self.plate_mass)
         _pos("mujoco.servo_kp_scale", self.servo_kp_scale)
+        check(_fin(self.contact_impedance) and 1e-4 <= self.contact_impedance <= 0.1, "mujoco.contact_impedance",
+              self.contact_impedance, "in [1e-4, 0.1]")  # fmt: skip
         check(
             _fin(self.contact_timeconst) and self.contact_timeconst >= 2 * self.timestep,
             "mujoco.contact_timeconst",
@@ -287,6 +309,9 @@ class MujocoConfig(Config):
         )
         check(isinstance(self.nconmax, int) and self.nconmax >= 1, "mujoco.nconmax", self.nconmax, "an integer >= 1")
         check(self.sensor in ("contact", "ft"), "mujoco.sensor", self.sensor, "'contact' or 'ft'")
+        check(self.sensor == "contact" or self.servo == "actuators", "mujoco.sensor", self.sensor,
+              "'contact' with servo='model' (the prescribed arm has no wrist dynamics); 'ft' needs "
+              "servo='actuators'")  # fmt: skip
 
 
 @dataclass
@@ -383,9 +408,8 @@ class ContactEnvConfig(Config):
 
     @property
     def substeps(self) -> int:
-        """Sensor samples (analytic) or physics steps (mujoco) per control cycle."""
-        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
-        return max(1, round(self.cycle / dt))
+        """Sensor samples per control cycle (both plants; the MuJoCo plant steps whole physics steps per sample)."""
+        return max(1, round(self.cycle * self.sensor.rate))
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field and value."""
@@ -421,11 +445,18 @@ class ContactEnvConfig(Config):
               "at least one row with action_mode='residual'")  # fmt: skip
         check(self.invalid_action in ("raise", "clip"), "invalid_action", self.invalid_action, "'raise' or 'clip'")
         check(self.autoreset_mode in AUTORESET, "autoreset_mode", self.autoreset_mode, f"one of {AUTORESET}")
-        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
-        n = self.cycle / dt
-        where = "sensor.rate" if self.plant == "analytic" else "mujoco.timestep"
-        check(abs(n - round(n)) < 1e-9 * n and round(n) >= 1, where, 1 / dt if self.plant == "analytic" else dt,
+        n = self.cycle * self.sensor.rate
+        check(abs(n - round(n)) < 1e-9 * n and round(n) >= 1, "sensor.rate", self.sensor.rate,
               f"an integer number of samples per cycle of {self.cycle} s")  # fmt: skip
+        if self.plant == "mujoco":
+            mc = self.mujoco
+            k = 1.0 / (self.sensor.rate * mc.timestep)
+            check(abs(k - round(k)) < 1e-9 * k and round(k) >= 1, "mujoco.timestep", mc.timestep,
+                  f"a whole number of physics steps per sensor sample of {1 / self.sensor.rate} s")  # fmt: skip
+            w = math.sqrt((self.sensor.stiffness + self.environment.stiffness[1]) / mc.plate_mass)
+            check(mc.servo != "model" or mc.timestep * w <= 1.0, "mujoco.timestep", mc.timestep,
+                  f"<= {1 / w:.3g} s: timestep · sqrt((K_s + K_e,max) / plate_mass) <= 1 for the contact matched to "
+                  "the sensor")  # fmt: skip
         check(
             self.reward.force_limit > self.target_force[1],
             "reward.force_limit",

@@ -6,7 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_history", "plot_learning_curve", "plot_policy_vs_fixed", "plot_responses", "plot_stability_map"]
+__all__ = [
+    "plot_history",
+    "plot_learning_curve",
+    "plot_plant_agreement",
+    "plot_policy_vs_fixed",
+    "plot_responses",
+    "plot_stability_map",
+]
 
 
 def _figure(w: float, h: float):
@@ -136,6 +143,26 @@ def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
     ax.set_ylabel("mean episode return (last 100 episodes)")
     ax.set_title("PPO training", fontsize=9)
     ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray, cycle: float, path) -> Path:
+    """Force traces ``(N, steps)`` of both plants with the same gains: analytic solid, MuJoCo dashed."""
+    fig = _figure(7.2, 4.4)
+    ax = fig.add_subplot()
+    for i, k in enumerate(K):
+        t = (np.arange(analytic.shape[1]) + 1) * cycle
+        ax.plot(t, analytic[i], "-", color=f"C{i % 10}", lw=1.1, label=f"{k:.0e} N/m" + (" (b/2)" if i >= len(K) // 2
+                                                                                            else ""))  # fmt: skip
+        ax.plot(t, mujoco[i], "--", color=f"C{i % 10}", lw=1.1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("contact force [N]")
+    ax.set_title("Same gains, analytic plant (solid) vs MuJoCo plant (dashed)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -81,7 +81,7 @@ class SceneRenderer:
         self.data.qpos[:] = self.qpos(0)
         mujoco.mj_kinematics(m, self.data)
         # the whole arm in view: look between the base and the tcp, from the front left, slightly above
-        self.camera.lookat[:] = 0.5 * self.data.site("tcp").xpos
+        self.camera.lookat[:] = 0.5 * (self.data.site("tcp").xpos + self.data.body("base_link").xpos)
         self.camera.distance, self.camera.azimuth, self.camera.elevation = 2.4, 135.0, -15.0
 
     def qpos(self, world: int) -> np.ndarray:
@@ -92,7 +92,7 @@ class SceneRenderer:
             q[:] = b.plant.qpos[world].double().cpu().numpy()
         else:
             q[:6] = b.state.q[world].cpu().numpy()
-            q[self._q_plate] = -float(b.plant.x[world, 2])  # x_e is along the normal (down); the slide axis is up
+            q[self._q_plate] = -float(b.plant.state_dict()["x_e"][world])  # x_e along the normal (down); slide up
         return q
 
     def render(self, world: int = 0) -> np.ndarray:

@@ -56,7 +56,7 @@ _RENDER = textwrap.dedent(
     a = env.batch.space.to_action(soft)
     for _ in range(60):
         env.step(a.numpy().astype(np.float32))
-    x_e = float(env.batch.plant.x[0, 2])
+    x_e = float(env.batch.plant.state_dict()["x_e"][0])
     assert x_e > 0.01, x_e
     f1 = env.render()
     q = env.batch.state.q[0].numpy()

@@ -7,9 +7,10 @@ Rows (one env-step = one 4 ms control cycle of one world):
   cycle, :meth:`envs.ContactBatch.capture`).
 * ``python loop`` — the same env as N single :class:`envs.ContactImpedanceEnv` stepped one after another in
   Python (what a per-env ``SyncVectorEnv`` does).
-* ``mujoco vector`` — the MuJoCo Warp plant (6-DOF KR10, plate per world) with the controller.
-* ``mujoco C`` — the same MJCF in MuJoCo C (``mujoco.rollout``, all host threads), physics only, the
-  plant's 4 physics steps per cycle counted as one env-step.
+* ``mujoco vector`` — the MuJoCo Warp plant (the KR10's servo model, plate per world) with the controller.
+* ``mujoco C`` — the scene's MJCF in MuJoCo C (``mujoco.rollout``, all host threads), physics only (MuJoCo's
+  position actuators hold the arm: rollout cannot prescribe joints), the physics steps of one cycle (16 at the
+  default 0.25 ms) counted as one env-step.
 
 Prints a table and writes ``bench_envs.json``. No timing assertions anywhere (tests only run ``--quick``).
 """
@@ -121,6 +122,8 @@ def _time_mujoco_c(cfg: ContactEnvConfig, n: int, steps: int) -> dict:
     from controllers import Q_TOOL_DOWN
     from envs._mujoco_plant import build_mjcf
 
+    # physics only: MuJoCo's own position servos hold the arm (rollout cannot prescribe the joints every step)
+    cfg = dataclasses.replace(cfg, mujoco=dataclasses.replace(cfg.mujoco, servo="actuators"))
     xml, _ = build_mjcf(cfg, load_kr10(cfg.tool), np.asarray(Q_TOOL_DOWN))
     m = mujoco.MjModel.from_xml_string(xml)
     nthread = max(1, os.cpu_count() or 1)
@@ -130,7 +133,7 @@ def _time_mujoco_c(cfg: ContactEnvConfig, n: int, steps: int) -> dict:
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     x0 = np.zeros(mujoco.mj_stateSize(m, spec))
     mujoco.mj_getState(m, d, x0, spec)
-    n_phys = steps * cfg.substeps
+    n_phys = steps * max(1, round(cfg.cycle / cfg.mujoco.timestep))
     ctrl = np.tile(np.asarray(Q_TOOL_DOWN), (n, n_phys, 1))
     ctrl[..., 2] += 1e-4  # press a little: contacts are active
     x0s = np.tile(x0, (n, 1))

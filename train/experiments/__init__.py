@@ -141,5 +141,7 @@ register(
 )
 register("labels", "point-cloud labeller on dataset depth vs simulator truth: bias, MAE, p95 per label and Δφ bin",
          "§6.3.2, label pipeline", "train.experiments.labels")  # fmt: skip
+register("plant-agreement", "MuJoCo plant vs analytic plant in closed loop, same gains, 1e3-1e5 N/m",
+         "§3.3 contact model (issue 38)", "train.experiments.plant_agreement")  # fmt: skip
 register("fig3.11-sampled", "§3.3 stability with the 4 ms cycle and the joint servos: claims, K_e,max map",
          "§3.3, Fig 3.9–3.11; §6.2.3, Table 6.2", "train.experiments.sampled_stability")  # fmt: skip

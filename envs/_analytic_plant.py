@@ -160,6 +160,7 @@ class AnalyticPlant:
         self.x = torch.zeros(n_envs, n, **tk)
         self.u_prev = torch.zeros(n_envs, **tk)
         self.e_prev = torch.zeros(n_envs, **tk)  # RSI PD: the error of the previous cycle
+        self.x0 = torch.zeros(n_envs, **tk)  # the environment's rest position (moves at material changes)
         self.K_s = float(cfg.sensor.stiffness)
         self.K_e = torch.zeros(n_envs, **tk)
         key = (
@@ -201,11 +202,28 @@ class AnalyticPlant:
         self.x.masked_fill_(mask[:, None], 0.0)
         self.u_prev.masked_fill_(mask, 0.0)
         self.e_prev.masked_fill_(mask, 0.0)
+        self.x0.masked_fill_(mask, 0.0)
+
+    def switch(self, index: torch.Tensor, mask: torch.Tensor) -> None:
+        """A material change in the worlds of ``mask``: stiffness level ``index (B,)``, the force continuous.
+
+        The states are kept relative to the environment's rest position ``x0`` (servo, sensor and environment are
+        shift-invariant), so the change moves ``x0`` by ``δ = x_e (1 − K_old / K_new)`` — the new material carries
+        ``K_new (x_e − δ) = K_old x_e`` — and swaps in the new level's matrices (a device gather, no host work).
+        """
+        ie = self.ns
+        K_new = self.levels[index]
+        d = torch.where(mask, self.x[:, ie] * (1.0 - self.K_e / K_new), 0.0)
+        self.x[:, 0] -= d
+        self.x[:, ie] -= d
+        self.u_prev -= d
+        self.x0 += d
+        self.configure_levels(index, mask)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Named views of the state (metres, m/s)."""
-        ie = self.ns
-        return {"x_r": self.x[:, 0], "v_r": self.x[:, 1], "x_e": self.x[:, ie], "v_e": self.x[:, ie + 1]}
+        """Named views of the state (metres, m/s; positions from the initial surface)."""
+        ie, x0 = self.ns, self.x0
+        return {"x_r": self.x[:, 0] + x0, "v_r": self.x[:, 1], "x_e": self.x[:, ie] + x0, "v_e": self.x[:, ie + 1]}
 
     @staticmethod
     def normal_force(samples: torch.Tensor) -> torch.Tensor:
@@ -230,6 +248,7 @@ class AnalyticPlant:
             ctrl_state: Unused (the 6-DOF plant reads the joint command from it).
         """
         x, n = self.x, self.n_sub
+        x_cmd = x_cmd - self.x0  # relative to the environment's rest position (0 without material changes)
         G1, G2 = self.G[:, 0], self.G[:, 1]
         if self.rsi:  # u_k = a0 e_k + a1 e_{k−1}, e_k = r(t_k) − x_r(t_k), held over the cycle
             e = self.u_prev - x[:, 0]

@@ -145,11 +145,20 @@ class EnvironmentConfig(Config):
             1e3 ≈ soft plaster, 4e3 = the 2-spring environment simulator of Fig 3.13, 1e7 ≈ cast iron.
         mass: ``m_e`` (kg).
         damping_ratio: ``ζ_e`` with ``b_e = 2 ζ_e sqrt(K_e m_e)``.
+        changes: Material changes within an episode (analytic plant): the episode is cut into ``changes + 1``
+            segments of equal length (each boundary moved by up to ``change_jitter`` of a segment), each with its
+            own ``K_e`` drawn log-uniformly from ``stiffness`` (the first one is the episode's draw, pin or reset
+            option). At a change the new material carries the current force (its surface sits where the old one
+            was compressed to: the environment force is continuous, its stiffness jumps), as when the tool passes
+            from a plaster layer onto the cast iron under it.
+        change_jitter: Largest shift of a segment boundary, as a fraction of a segment (in ``[0, 0.5)``).
     """
 
     stiffness: tuple[float, float] = (1.0e3, 1.0e7)
     mass: float = 2.0
     damping_ratio: float = 0.1
+    changes: int = 0
+    change_jitter: float = 0.2
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
@@ -161,6 +170,10 @@ class EnvironmentConfig(Config):
             self.damping_ratio,
             ">= 0",
         )
+        ok = isinstance(self.changes, int) and not isinstance(self.changes, bool) and 0 <= self.changes <= 16
+        check(ok, "environment.changes", self.changes, "an integer in [0, 16]")
+        check(_fin(self.change_jitter) and 0 <= self.change_jitter < 0.5, "environment.change_jitter",
+              self.change_jitter, "in [0, 0.5)")  # fmt: skip
 
 
 @dataclass
@@ -457,6 +470,10 @@ class ContactEnvConfig(Config):
             check(mc.servo != "model" or mc.timestep * w <= 1.0, "mujoco.timestep", mc.timestep,
                   f"<= {1 / w:.3g} s: timestep · sqrt((K_s + K_e,max) / plate_mass) <= 1 for the contact matched to "
                   "the sensor")  # fmt: skip
+        check(self.environment.changes == 0 or self.plant == "analytic", "environment.changes",
+              self.environment.changes, "0 with plant='mujoco' (material changes: analytic plant)")  # fmt: skip
+        check(self.environment.changes < self.max_steps, "environment.changes", self.environment.changes,
+              f"fewer than the episode's {self.max_steps} cycles")  # fmt: skip
         check(
             self.reward.force_limit > self.target_force[1],
             "reward.force_limit",

@@ -117,6 +117,11 @@ class ContactBatch:
         self.X_d = self.T0.expand(B, 4, 4).clone()
         self.F_sens = torch.zeros(B, 6, **tk)
         self.F_d = torch.zeros(B, 6, **tk)
+        self.materials = None
+        if cfg.environment.changes:  # material changes within the episode (analytic plant)
+            from ._materials import MaterialChanges
+
+            self.materials = MaterialChanges(self)
         self.pinned_stiffness: torch.Tensor | None = None
         self.pinned_params: torch.Tensor | None = None
         self._graph = None
@@ -191,9 +196,10 @@ class ContactBatch:
             self.env_stiffness.copy_(torch.where(mask, self.pinned_stiffness, self.env_stiffness))
             ids = torch.nonzero(mask)[:, 0]
             self.plant.configure(self.env_stiffness[ids], ids)
+        if self.materials is not None:
+            self.materials.draw(self.key, mask, self.plant.levels.numel())
         if cfg.action_mode == "residual":
-            near = (torch.log10(self.env_stiffness)[:, None] - self._sched_logk).abs().argmin(-1)
-            self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
+            self.update_schedule(mask)
         flo, fhi = cfg.target_force
         F_t = flo + (fhi - flo) * _rng.uniform_k(self.key, _C_FT)
         if target_force is not None:
@@ -221,6 +227,11 @@ class ContactBatch:
             t.masked_fill_(m, False)
         self.log_params.copy_(torch.where(m[:, None], 0.5 * (self.space.lo + self.space.hi), self.log_params))
         return self.observation()
+
+    def update_schedule(self, mask: torch.Tensor) -> None:
+        """``residual`` mode: the worlds of ``mask`` take the schedule's row nearest their ``log10 K_e``."""
+        near = (torch.log10(self.env_stiffness)[:, None] - self._sched_logk).abs().argmin(-1)
+        self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
 
     def _reset_controller(self, mask: torch.Tensor) -> None:
         """Masked restart of the controller state at ``q0`` at rest (in place, no host sync)."""
@@ -289,6 +300,8 @@ class ContactBatch:
         self.path_err.copy_((d - dn[:, None] * self.normal).norm(dim=-1))
         self.v_n.copy_(mv(s.twist[:, :3], self.normal))
         x_cmd = mv(p - self.p0, self.normal)
+        if self.materials is not None:
+            self.materials.apply(self)
         self.plant.step(x_cmd, self.F_samples, s)
         self._sense()
         return self._score(F_d)

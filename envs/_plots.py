@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "plot_adaptation_episode",
     "plot_history",
     "plot_learning_curve",
+    "plot_learning_curves",
     "plot_plant_agreement",
     "plot_policy_vs_fixed",
     "plot_responses",
@@ -163,6 +165,56 @@ def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray
     ax.set_title("Same gains, analytic plant (solid) vs MuJoCo plant (dashed)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_learning_curves(curves: list[tuple[str, Path]], baselines: dict[str, float], path) -> Path:
+    """Mean training-episode return vs environment steps per run (SB3 ``progress.csv``).
+
+    The baselines' held-out mean returns are horizontal lines.
+    """
+    import csv
+
+    fig = _figure(7.2, 4.4)
+    ax = fig.add_subplot()
+    for i, (label, csv_path) in enumerate(curves):
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("rollout/ep_rew_mean")]
+        x = np.array([float(r["time/total_timesteps"]) for r in rows])
+        y = np.array([float(r["rollout/ep_rew_mean"]) for r in rows])
+        ax.plot(x, y, "-", color=f"C{i % 10}", lw=1.1, label=label)
+    for j, (name, v) in enumerate(baselines.items()):
+        ax.axhline(v, color="k", ls=("--", ":")[j % 2], lw=1.0, label=f"{name} (held-out mean)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean episode return (training episodes)")
+    ax.set_title("Changing-material task: learning curves", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+def plot_adaptation_episode(fixed: dict, schedule: dict, learned: dict, cycle: float, path, episode: int = 0) -> Path:
+    """One held-out episode: the contact force of every method and the stiffness over time."""
+    fig = _figure(7.2, 5.2)
+    ax, ax2 = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
+    t = (np.arange(fixed["force"].shape[1]) + 1) * cycle
+    ax.plot(t, fixed["force"][episode], "k--", lw=1.0, label="fixed set")
+    ax.plot(t, schedule["force"][episode], "k:", lw=1.2, label="oracle schedule")
+    for i, (name, m) in enumerate(learned.items()):
+        ax.plot(t, m["force"][episode], "-", color=f"C{i}", lw=1.1, label=name.upper())
+    ax.set_ylabel("contact force [N]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax2.semilogy(t, fixed["env_stiffness_t"][episode], "k-", lw=1.0)
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("K_e [N/m]")
+    ax2.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -76,6 +76,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "_cmd_train",
         "SB3 PPO variable-impedance policy on the batched env; --evaluate vs tuned fixed parameters",
     ),
+    "train adapt": (
+        "_cmd_train_adapt",
+        "changing-material task: SB3 PPO/SAC vs a return-optimized fixed set and the oracle gain schedule, seeds",
+    ),
     "tune impedance": (
         "_cmd_tune",
         "grid search + CEM over impedance parameters in thousands of batched worlds; stability map",

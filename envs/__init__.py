@@ -5,6 +5,8 @@ Public API (see docs/ENVS.md):
 * :class:`ContactImpedanceEnv` — ``cfw/ContactImpedance-v0`` (registered with gymnasium on import):
   press the tool against an environment of 1e3–1e7 N/m, reach and hold a desired force while following a
   path; the action sets the normal-axis impedance (stiffness, damping ratio, virtual mass, PD gains).
+* ``cfw/ChangingMaterial-v0``: the same env with two material changes per episode (docs/ENVS.md,
+  ``envs._adaptation.task_config``).
 * :class:`ContactImpedanceVectorEnv` — the same task for ``num_envs`` worlds as one batch on the device
   (``gymnasium.vector.VectorEnv``, explicit autoreset mode); NumPy outputs (default) or torch tensors.
 * :class:`SB3VecEnv` — stable-baselines3 adapter (one device→host copy per step); stable-baselines3 is
@@ -50,6 +52,19 @@ if ENV_ID not in _gym.registry:
         max_episode_steps=ContactEnvConfig().max_steps,  # the default 1 s episode; the env also truncates itself
     )
 
+ADAPT_ENV_ID = "cfw/ChangingMaterial-v0"
+
+if ADAPT_ENV_ID not in _gym.registry:
+    from ._adaptation import TASK_SECONDS, task_config
+
+    _gym.register(
+        id=ADAPT_ENV_ID,
+        entry_point="envs._contact_env:ContactImpedanceEnv",
+        vector_entry_point="envs._vector:ContactImpedanceVectorEnv",
+        max_episode_steps=round(TASK_SECONDS / ContactEnvConfig().cycle),
+        kwargs={"config": task_config()},  # two material changes per episode, the material not observed
+    )
+
 PLASTER_ENV_ID = "cfw/Plastering-v0"
 
 if PLASTER_ENV_ID not in _gym.registry:
@@ -71,6 +86,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "ADAPT_ENV_ID",
     "ENV_ID",
     "PLASTER_ENV_ID",
     "OBS_NAMES",

@@ -182,6 +182,22 @@ def test_oracle_schedule_as_residual_equals_the_schedule_read_from_the_observati
     assert (np.diff(run_episodes(cfg, seeds[:1], record=True)["env_stiffness_t"][0]) != 0).sum() == 2  # two changes
 
 
+def test_registered_env_changes_material_twice_per_episode():
+    import gymnasium as gym
+
+    import envs
+
+    env = gym.make(envs.ADAPT_ENV_ID)
+    assert env.unwrapped.config == task_config()
+    env.reset(seed=3)
+    K, done, n = [], False, 0
+    while not done:
+        _, _, term, trunc, _ = env.step(np.zeros(5, np.float32))
+        K.append(float(env.unwrapped.batch.env_stiffness[0]))
+        done, n = term or trunc, n + 1
+    assert n == 375 and (np.diff(K) != 0).sum() == 2 and 1e3 <= min(K) and max(K) <= 1e7
+
+
 def test_mujoco_plant_refuses_material_changes():
     with pytest.raises(ValueError, match="environment.changes"):
         task_config(plant="mujoco")

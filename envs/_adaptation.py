@@ -19,7 +19,7 @@ materials, boundaries and sensor noise for every method):
   stiffness; in the task it applies the row nearest the true current ``K_e`` from the cycle after every change
   (it knows the material; the env's ``residual`` mode with a zero action).
 
-A learned policy acts in the ``residual`` mode around one of them (``train/_cmd_adapt.py``): around the fixed set
+A learned policy acts in the ``residual`` mode around one of them (``train/_cmd_train_adapt.py``): around the fixed set
 when the material is unknown (the policy must adapt from the force it measures), around the schedule when it is
 known. :func:`run_episodes` evaluates any of them.
 """

@@ -231,3 +231,10 @@ def test_train_adapt_quick(tmp_path):
         assert res["verdict"][algo].startswith("beats" if beats else "does not beat"), res["verdict"]
         assert len(runs[0]["heldout"]["returns"]) == 6 and runs[0]["timesteps"] >= 600
     assert res["all_beat_both"] == all(v.startswith("beats") for v in res["verdict"].values())
+    table = (out / "results.md").read_text()  # per seed and mean, every method
+    for name in ("fixed", "schedule"):
+        assert f"| {name} (" in table and f"| {res['baselines'][name]['mean_return']:.2f} |" in table
+    for algo, runs in res["learned"].items():
+        r = runs[0]["heldout"]
+        assert f"| {algo.upper()} seed 0 | {r['mean_return']:.2f} | {100 * r['mean_overshoot']:.1f} / " in table
+        assert f"| **{algo.upper()} (1 seeds)** | {r['mean_return']:.2f} ± 0.00 |" in table

@@ -227,10 +227,15 @@ def _train(algo: str, seed: int, cfg: AdaptConfig, env, ctx: RunContext):
     return model, {"timesteps": int(model.num_timesteps), "train_wall_s": wall, "dir": run.name, **worlds}
 
 
+def _row(name: str, ret: str, overshoot: float, max_overshoot: float, force_error: float, unstable, losses) -> str:
+    o = f"{100 * overshoot:.1f} / {100 * max_overshoot:.1f} %"
+    return f"| {name} | {ret} | {o} | {force_error:.3f} | {unstable} | {losses} |"
+
+
 def _table(res: dict) -> str:
     lines = [
         f"Changing-material task ({'known' if res['known'] else 'unknown'} material): {res['heldout_episodes']} "
-        "held-out episodes, the same for every method; learned rows: mean ± std over training seeds.",
+        "held-out episodes, the same for every method; learned rows: per training seed, then mean ± std over seeds.",
         "",
         "| method | mean return | mean / max overshoot | mean force error (N) | unstable episodes | contact-loss "
         "episodes |",
@@ -238,11 +243,9 @@ def _table(res: dict) -> str:
     ]
     for name in ("fixed", "schedule"):
         s = res["baselines"][name]
-        lines.append(
-            f"| {name} ({res['baseline_labels'][name]}) | {s['mean_return']:.2f} | "
-            f"{100 * s['mean_overshoot']:.1f} / {100 * s['max_overshoot']:.1f} % | "
-            f"{s['mean_force_error_N']:.3f} | {s['unstable_episodes']} | {s['contact_loss_episodes']} |"
-        )
+        lines.append(_row(f"{name} ({res['baseline_labels'][name]})", f"{s['mean_return']:.2f}", s["mean_overshoot"],
+                          s["max_overshoot"], s["mean_force_error_N"], s["unstable_episodes"],
+                          s["contact_loss_episodes"]))  # fmt: skip
     for algo, runs in res["learned"].items():
         r = np.array([x["heldout"]["mean_return"] for x in runs])
         o = np.array([x["heldout"]["mean_overshoot"] for x in runs])
@@ -250,8 +253,13 @@ def _table(res: dict) -> str:
         fe = np.mean([x["heldout"]["mean_force_error_N"] for x in runs])
         un = sum(x["heldout"]["unstable_episodes"] for x in runs)
         cl = sum(x["heldout"]["contact_loss_episodes"] for x in runs)
-        lines.append(f"| {algo.upper()} ({len(runs)} seeds) | {r.mean():.2f} ± {r.std():.2f} | {100 * o.mean():.1f} / "
-                     f"{100 * mo:.1f} % | {fe:.3f} | {un} (all seeds) | {cl} (all seeds) |")  # fmt: skip
+        for x in runs:
+            h = x["heldout"]
+            lines.append(_row(f"{algo.upper()} seed {x['seed']}", f"{h['mean_return']:.2f}", h["mean_overshoot"],
+                              h["max_overshoot"], h["mean_force_error_N"], h["unstable_episodes"],
+                              h["contact_loss_episodes"]))  # fmt: skip
+        lines.append(_row(f"**{algo.upper()} ({len(runs)} seeds)**", f"{r.mean():.2f} ± {r.std():.2f}", o.mean(), mo,
+                          fe, f"{un} (all seeds)", f"{cl} (all seeds)"))  # fmt: skip
     lines.append("")
     for algo, v in res["verdict"].items():
         lines.append(f"{algo.upper()}: {v}")

@@ -8,16 +8,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from cfw_learn import TOOLS, Config, check
 from controllers import ComplianceConfig
 
 __all__ = [
     "PARAM_NAMES",
+    "SERVO_PRESETS",
     "ContactEnvConfig",
     "EnvironmentConfig",
     "ImpedanceBounds",
     "LateralConfig",
+    "MUJOCO_BACKENDS",
+    "MUJOCO_SERVOS",
     "MujocoConfig",
     "RewardConfig",
     "SensorConfig",
@@ -86,26 +90,50 @@ class SensorConfig(Config):
         check(isinstance(self.order, int) and 1 <= self.order <= 8, "sensor.order", self.order, "an integer 1..8")
 
 
+SERVO_PRESETS = ("pt2", "A2", "A3", "A5")
+"""``ServoConfig.preset``: the PT2 of ``omega``/``zeta``, or a Table 6.2 joint loop with its designed RSI PD."""
+
+
 @dataclass
 class ServoConfig(Config):
-    """Joint-servo lag of the position-controlled arm along the normal (analytic plant): a PT2.
+    """Joint-servo lag of the position-controlled arm (both plants): one :class:`controllers.ServoModel`.
 
     The command computed in cycle ``k`` is interpolated linearly over cycle ``k + 1`` (the RSI transport
-    delay and fine interpolation); the tcp follows the interpolated command through
-    ``ω² / (s² + 2 ζ ω s + ω²)``.
+    delay and fine interpolation); the joints follow it through the servo model. With equal closed-loop
+    dynamics of the joints the tcp follows the same model (Eq 6.9–6.12), so one model serves the normal axis
+    of the analytic plant, every joint of the MuJoCo plant and the sampled loop model of the tuner.
 
     Attributes:
-        omega: Servo bandwidth ``ω`` (rad/s).
-        zeta: Servo damping ratio.
+        preset: ``"pt2"`` — ``ω² / (s² + 2 ζ ω s + ω²)`` of the interpolated command (``omega``, ``zeta``);
+            ``"A2"``, ``"A3"``, ``"A5"`` — the identified Table 6.2 joint (Eq 6.7) closed by the RSI PD
+            (Eq 6.14) designed to the thesis's targets (``controllers.ServoModel.table_6_2(joint)``: A3/A5
+            t_1% 120 ms, A2 180 ms); the PD samples the command at the start of each cycle and holds its output.
+        omega: PT2 bandwidth ``ω`` (rad/s; ``preset="pt2"`` only).
+        zeta: PT2 damping ratio (``preset="pt2"`` only).
     """
 
+    preset: str = "pt2"
     omega: float = 2.0 * math.pi * 20.0
     zeta: float = 0.9
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
+        check(self.preset in SERVO_PRESETS, "servo.preset", self.preset, f"one of {SERVO_PRESETS}")
         _pos("servo.omega", self.omega)
         _pos("servo.zeta", self.zeta)
+
+    def model(self):
+        """The :class:`controllers.ServoModel` of this config (one per preset; cached per value)."""
+        return _servo_model(self.preset, float(self.omega), float(self.zeta))
+
+
+@lru_cache(maxsize=32)
+def _servo_model(preset: str, omega: float, zeta: float):
+    from controllers import ServoModel
+
+    if preset == "pt2":
+        return ServoModel.pt2(omega, zeta, label=f"PT2 {omega / (2 * math.pi):.3g} Hz, ζ {zeta:.3g}")
+    return ServoModel.table_6_2(preset, "designed")
 
 
 @dataclass
@@ -117,11 +145,20 @@ class EnvironmentConfig(Config):
             1e3 ≈ soft plaster, 4e3 = the 2-spring environment simulator of Fig 3.13, 1e7 ≈ cast iron.
         mass: ``m_e`` (kg).
         damping_ratio: ``ζ_e`` with ``b_e = 2 ζ_e sqrt(K_e m_e)``.
+        changes: Material changes within an episode (analytic plant): the episode is cut into ``changes + 1``
+            segments of equal length (each boundary moved by up to ``change_jitter`` of a segment), each with its
+            own ``K_e`` drawn log-uniformly from ``stiffness`` (the first one is the episode's draw, pin or reset
+            option). At a change the new material carries the current force (its surface sits where the old one
+            was compressed to: the environment force is continuous, its stiffness jumps), as when the tool passes
+            from a plaster layer onto the cast iron under it.
+        change_jitter: Largest shift of a segment boundary, as a fraction of a segment (in ``[0, 0.5)``).
     """
 
     stiffness: tuple[float, float] = (1.0e3, 1.0e7)
     mass: float = 2.0
     damping_ratio: float = 0.1
+    changes: int = 0
+    change_jitter: float = 0.2
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
@@ -133,6 +170,10 @@ class EnvironmentConfig(Config):
             self.damping_ratio,
             ">= 0",
         )
+        ok = isinstance(self.changes, int) and not isinstance(self.changes, bool) and 0 <= self.changes <= 16
+        check(ok, "environment.changes", self.changes, "an integer in [0, 16]")
+        check(_fin(self.change_jitter) and 0 <= self.change_jitter < 0.5, "environment.change_jitter",
+              self.change_jitter, "in [0, 0.5)")  # fmt: skip
 
 
 @dataclass
@@ -225,23 +266,39 @@ class LateralConfig(Config):
             _pos(f"lateral.{k}", getattr(self, k))
 
 
+MUJOCO_SERVOS = ("model", "actuators")
+MUJOCO_BACKENDS = ("warp", "c")
+
+
 @dataclass
 class MujocoConfig(Config):
-    """The ``mujoco`` plant: KR10 in MuJoCo Warp pressing a plate on a spring-loaded slide.
+    """The ``mujoco`` plant: the KR10 in MuJoCo pressing a plate on a spring-loaded slide (see docs/ENVS.md).
 
     Attributes:
-        timestep: Physics step (s); the control cycle must be an integer multiple.
+        servo: ``"model"`` — the joints follow the env's servo model (``ContactEnvConfig.servo``, as the analytic
+            plant) and a prescribed sphere at their tcp touches the plate through a contact matched to the sensor
+            (``K_s``, ``b_s``): the closed-loop-faithful plant; ``"actuators"`` — MuJoCo's position actuators track
+            the command (a compliant arm; needed for ``sensor="ft"``).
+        backend: ``"warp"`` (MuJoCo Warp, batched on the device) or ``"c"`` (the C ``mujoco`` package, one world at
+            a time on the host: the same MJCF and code path, for small CPU runs).
+        timestep: Physics step (s); a whole number of steps per sensor sample. With ``servo="model"``
+            ``timestep · sqrt((K_s + K_e,max) / plate_mass) <= 1`` (the contact is explicit in the step).
         plate_mass: Mass of the plate on the slide (kg).
-        servo_kp_scale: Factor on the MJCF position-servo stiffness (cfw_learn defaults).
-        contact_timeconst: MuJoCo ``solref`` time constant of the tool–plate contact (s), >= 2 timesteps.
-        nconmax: Contact buffer per world.
+        contact_impedance: ``servo="model"``: MuJoCo's constant contact impedance ``d`` (``solimp``); the contact
+            takes ~``d`` of the plate's own spring force on top of the sensor law, so keep it small.
+        servo_kp_scale: ``servo="actuators"``: factor on the MJCF position-servo stiffness (cfw_learn defaults).
+        contact_timeconst: ``servo="actuators"``: ``solref`` time constant of the tip–plate contact (s), >= 2 steps.
+        nconmax: Contact buffer per world (Warp).
         gravity: Gravity on (the tool weight then loads the ``ft`` sensor; ``contact`` is unaffected).
         sensor: ``"contact"`` (the tip–plate contact wrench: an F/T sensor with ideal tool weight and inertia
-            compensation) or ``"ft"`` (MuJoCo's wrist force/torque sensor, tool inertia included).
+            compensation) or ``"ft"`` (MuJoCo's wrist force/torque sensor, tool inertia included; actuators only).
     """
 
-    timestep: float = 0.001
+    servo: str = "model"
+    backend: str = "warp"
+    timestep: float = 0.00025
     plate_mass: float = 2.0
+    contact_impedance: float = 1e-3
     servo_kp_scale: float = 30.0
     contact_timeconst: float = 0.002
     nconmax: int = 8
@@ -250,9 +307,13 @@ class MujocoConfig(Config):
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
+        check(self.servo in MUJOCO_SERVOS, "mujoco.servo", self.servo, f"one of {MUJOCO_SERVOS}")
+        check(self.backend in MUJOCO_BACKENDS, "mujoco.backend", self.backend, f"one of {MUJOCO_BACKENDS}")
         _pos("mujoco.timestep", self.timestep)
         _pos("mujoco.plate_mass", self.plate_mass)
         _pos("mujoco.servo_kp_scale", self.servo_kp_scale)
+        check(_fin(self.contact_impedance) and 1e-4 <= self.contact_impedance <= 0.1, "mujoco.contact_impedance",
+              self.contact_impedance, "in [1e-4, 0.1]")  # fmt: skip
         check(
             _fin(self.contact_timeconst) and self.contact_timeconst >= 2 * self.timestep,
             "mujoco.contact_timeconst",
@@ -261,6 +322,9 @@ class MujocoConfig(Config):
         )
         check(isinstance(self.nconmax, int) and self.nconmax >= 1, "mujoco.nconmax", self.nconmax, "an integer >= 1")
         check(self.sensor in ("contact", "ft"), "mujoco.sensor", self.sensor, "'contact' or 'ft'")
+        check(self.sensor == "contact" or self.servo == "actuators", "mujoco.sensor", self.sensor,
+              "'contact' with servo='model' (the prescribed arm has no wrist dynamics); 'ft' needs "
+              "servo='actuators'")  # fmt: skip
 
 
 @dataclass
@@ -298,7 +362,7 @@ class ContactEnvConfig(Config):
         autoreset_mode: Vector env: ``"next_step"`` (gymnasium's default, which its ``NormalizeObservation``
             requires) or ``"same_step"`` (final obs in ``info``; the SB3 adapter's).
         sensor: F/T sensor model.
-        servo: Joint-servo lag (analytic plant).
+        servo: Joint-servo model (both plants).
         environment: Environment stiffness range and its mass/damping.
         reward: Reward weights and limits.
         bounds: Action → parameter ranges.
@@ -357,9 +421,8 @@ class ContactEnvConfig(Config):
 
     @property
     def substeps(self) -> int:
-        """Sensor samples (analytic) or physics steps (mujoco) per control cycle."""
-        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
-        return max(1, round(self.cycle / dt))
+        """Sensor samples per control cycle (both plants; the MuJoCo plant steps whole physics steps per sample)."""
+        return max(1, round(self.cycle * self.sensor.rate))
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field and value."""
@@ -395,11 +458,22 @@ class ContactEnvConfig(Config):
               "at least one row with action_mode='residual'")  # fmt: skip
         check(self.invalid_action in ("raise", "clip"), "invalid_action", self.invalid_action, "'raise' or 'clip'")
         check(self.autoreset_mode in AUTORESET, "autoreset_mode", self.autoreset_mode, f"one of {AUTORESET}")
-        dt = 1.0 / self.sensor.rate if self.plant == "analytic" else self.mujoco.timestep
-        n = self.cycle / dt
-        where = "sensor.rate" if self.plant == "analytic" else "mujoco.timestep"
-        check(abs(n - round(n)) < 1e-9 * n and round(n) >= 1, where, 1 / dt if self.plant == "analytic" else dt,
+        n = self.cycle * self.sensor.rate
+        check(abs(n - round(n)) < 1e-9 * n and round(n) >= 1, "sensor.rate", self.sensor.rate,
               f"an integer number of samples per cycle of {self.cycle} s")  # fmt: skip
+        if self.plant == "mujoco":
+            mc = self.mujoco
+            k = 1.0 / (self.sensor.rate * mc.timestep)
+            check(abs(k - round(k)) < 1e-9 * k and round(k) >= 1, "mujoco.timestep", mc.timestep,
+                  f"a whole number of physics steps per sensor sample of {1 / self.sensor.rate} s")  # fmt: skip
+            w = math.sqrt((self.sensor.stiffness + self.environment.stiffness[1]) / mc.plate_mass)
+            check(mc.servo != "model" or mc.timestep * w <= 1.0, "mujoco.timestep", mc.timestep,
+                  f"<= {1 / w:.3g} s: timestep · sqrt((K_s + K_e,max) / plate_mass) <= 1 for the contact matched to "
+                  "the sensor")  # fmt: skip
+        check(self.environment.changes == 0 or self.plant == "analytic", "environment.changes",
+              self.environment.changes, "0 with plant='mujoco' (material changes: analytic plant)")  # fmt: skip
+        check(self.environment.changes < self.max_steps, "environment.changes", self.environment.changes,
+              f"fewer than the episode's {self.max_steps} cycles")  # fmt: skip
         check(
             self.reward.force_limit > self.target_force[1],
             "reward.force_limit",

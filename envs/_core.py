@@ -108,15 +108,20 @@ class ContactBatch:
         self.latched = zb()
         self.F_meas = torch.zeros(B, self.C, **tk)
         self.F_true, self.F_prev, self.v_n, self.path_err = z(), z(), z(), z()
-        self.contact_seen, self.ended = zb(), zb()
+        self.contact_seen, self.ended, self.half_seen = zb(), zb(), zb()
         self.peak, self.ss_sum, self.ret = z(), z(), z()
-        self.dev_mid, self.dev_end, self.f_min = z(), z(), z()
+        self.dev_mid, self.dev_end, self.f_min, self.f_dip = z(), z(), z(), z()
         self.last_out, self.ss_n, self.losses, self.invalid = zi(), zi(), zi(), zi()
         self.last_out_tight = zi()
         self.unstable = zb()
         self.X_d = self.T0.expand(B, 4, 4).clone()
         self.F_sens = torch.zeros(B, 6, **tk)
         self.F_d = torch.zeros(B, 6, **tk)
+        self.materials = None
+        if cfg.environment.changes:  # material changes within the episode (analytic plant)
+            from ._materials import MaterialChanges
+
+            self.materials = MaterialChanges(self)
         self.pinned_stiffness: torch.Tensor | None = None
         self.pinned_params: torch.Tensor | None = None
         self._graph = None
@@ -191,9 +196,10 @@ class ContactBatch:
             self.env_stiffness.copy_(torch.where(mask, self.pinned_stiffness, self.env_stiffness))
             ids = torch.nonzero(mask)[:, 0]
             self.plant.configure(self.env_stiffness[ids], ids)
+        if self.materials is not None:
+            self.materials.draw(self.key, mask, self.plant.levels.numel())
         if cfg.action_mode == "residual":
-            near = (torch.log10(self.env_stiffness)[:, None] - self._sched_logk).abs().argmin(-1)
-            self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
+            self.update_schedule(mask)
         flo, fhi = cfg.target_force
         F_t = flo + (fhi - flo) * _rng.uniform_k(self.key, _C_FT)
         if target_force is not None:
@@ -216,10 +222,16 @@ class ContactBatch:
         for t in (self.t, self.last_out, self.last_out_tight, self.ss_n, self.losses, self.invalid):
             t.masked_fill_(m, 0)
         self.f_min.masked_fill_(m, math.inf)
-        for t in (self.latched, self.contact_seen, self.ended, self.unstable):
+        self.f_dip.masked_fill_(m, math.inf)
+        for t in (self.latched, self.contact_seen, self.ended, self.unstable, self.half_seen):
             t.masked_fill_(m, False)
         self.log_params.copy_(torch.where(m[:, None], 0.5 * (self.space.lo + self.space.hi), self.log_params))
         return self.observation()
+
+    def update_schedule(self, mask: torch.Tensor) -> None:
+        """``residual`` mode: the worlds of ``mask`` take the schedule's row nearest their ``log10 K_e``."""
+        near = (torch.log10(self.env_stiffness)[:, None] - self._sched_logk).abs().argmin(-1)
+        self.base_action.copy_(torch.where(mask[:, None], self._sched_action[near], self.base_action))
 
     def _reset_controller(self, mask: torch.Tensor) -> None:
         """Masked restart of the controller state at ``q0`` at rest (in place, no host sync)."""
@@ -288,6 +300,8 @@ class ContactBatch:
         self.path_err.copy_((d - dn[:, None] * self.normal).norm(dim=-1))
         self.v_n.copy_(mv(s.twist[:, :3], self.normal))
         x_cmd = mv(p - self.p0, self.normal)
+        if self.materials is not None:
+            self.materials.apply(self)
         self.plant.step(x_cmd, self.F_samples, s)
         self._sense()
         return self._score(F_d)
@@ -325,6 +339,11 @@ class ContactBatch:
         F_lo = F.amin(1)
         lost = self.contact_seen & (F_lo <= 0.0)
         self.f_min.copy_(torch.where(self.contact_seen, torch.minimum(self.f_min, F_lo), self.f_min))
+        # impact dip: the smallest sample after the force first reached half the target (that sample included)
+        half = F > (0.5 * self.F_target)[:, None]
+        after = self.half_seen[:, None] | (torch.cumsum(half.to(torch.int32), 1) > 0)
+        self.f_dip.copy_(torch.minimum(self.f_dip, torch.where(after, F, math.inf).amin(1)))
+        self.half_seen |= half.any(1)
         unstable = (
             (F.amax(1) > rw.force_limit)
             | (self.v_n.abs() > rw.velocity_limit)
@@ -446,7 +465,9 @@ class ContactBatch:
         ``contact_losses`` (cycles without contact after the first contact), ``unstable`` (terminated),
         ``growing`` (the deviation from the target over the last 20 % exceeds that over 40–60 % and 5 % of the
         target: an oscillation that has not decayed), ``min_force`` (smallest contact force after the first
-        contact, N; ``inf`` before it), ``return``, ``steps``.
+        contact, N; ``inf`` before it), ``impact_dip`` (smallest contact force after the force first reached half
+        the target, as a fraction of the target; ``inf`` before that: how far the force falls back after the
+        impact), ``return``, ``steps``.
         """
         cfg = self.cfg
         ss = (self.ss_sum / self.ss_n.clamp_min(1)) - self.F_target
@@ -462,6 +483,7 @@ class ContactBatch:
             "unstable": self.unstable,
             "growing": (self.dev_end > self.dev_mid) & (self.dev_end > 0.05 * self.F_target),
             "min_force": self.f_min,
+            "impact_dip": self.f_dip / self.F_target,
             "return": self.ret,
             "steps": self.t,
             "env_stiffness": self.env_stiffness,

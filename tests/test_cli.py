@@ -157,7 +157,8 @@ def test_declared_table_matches_registry_and_every_command_parses():
     assert set(REGISTRY) == set(table)
     for name, (module, text) in table.items():
         assert REGISTRY[name].run.__module__ == f"train.{module}" and REGISTRY[name].help == text
-        args = build_parser(name).parse_args([*name.split(), "--device", "cpu", "--out", "x"])
+        positional = {"sweep run": ["sweep.yaml"]}.get(name, [])  # commands with a required positional argument
+        args = build_parser(name).parse_args([*name.split(), *positional, "--device", "cpu", "--out", "x"])
         assert args._cmd.name == name and args.device == "cpu"
 
 

@@ -13,9 +13,10 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is the [scale] extra: pip install 'cfw-learn[scale]'")
 from ray.cluster_utils import Cluster  # noqa: E402
+from test_scale_shard import param_draws  # noqa: E402
 
 import envs  # noqa: E402
-from envs._tuning import TuneConfig, _grid  # noqa: E402
+from envs._tuning import TuneConfig  # noqa: E402
 from train._scale import ShardPool  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +39,7 @@ def two_nodes():
 def test_shards_run_on_both_nodes_with_the_unsharded_numbers(two_nodes):
     tc = TuneConfig(quick=True).resolved()
     env = dataclasses.replace(tc.env, target_force=(20.0, 20.0), episode_seconds=0.2, profile="step")
-    lp = _grid(env, tc)[:24]
+    lp = param_draws(env, 24, seed=1)
     K = np.full(len(lp), 1e4)
     ref = envs.evaluate_params(env, lp, K, "cpu", 3)
     with ShardPool(envs.PinnedWorlds, workers=2, cpus_per_worker=1.0) as pool:

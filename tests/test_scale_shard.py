@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs._tuning import TuneConfig, _grid
+from envs._tuning import TuneConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,15 +23,26 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def worlds():
-    """80 candidate worlds: 40 grid points unstable at 1e7 N/m, then 40 grid points (stable and not) at 1e3 N/m."""
+    """80 candidate worlds: 40 draws unstable early at 1e7 N/m, then 40 draws (stable and not) at 1e3 N/m."""
     tc = TuneConfig(quick=True).resolved()
     env = dataclasses.replace(tc.env, target_force=(20.0, 20.0), episode_seconds=0.4, profile="step")
-    g = _grid(env, tc)
-    unstable = envs.evaluate_params(env, g, np.full(len(g), 1e7), "cpu", 0)["unstable"]
-    assert unstable.sum() >= 40, "the stiff end of the grid should hold 40 unstable candidates"
-    lp = np.concatenate([g[unstable][:40], g[:40]])
+    b = env.bounds
+    lo, hi = (np.array([getattr(b, k)[i] for k in envs.PARAM_NAMES]) for i in (0, 1))
+    # near the soft, light, high-gain corner: unstable within the first check at 1e7 N/m
+    corner = lo + (hi - lo) * np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+    fast = np.clip(corner + (hi - lo) * np.random.default_rng(0).uniform(-0.05, 0.05, (40, 5)), lo, hi)
+    m = envs.evaluate_params(env, fast, np.full(40, 1e7), "cpu", 0)
+    assert m["unstable"].all() and (m["steps"] < env.max_steps).all(), "the corner sets should stop early"
+    lp = np.concatenate([fast, param_draws(env, 40, seed=0)])
     K = np.repeat([1e7, 1e3], 40)
     return env, lp, K
+
+
+def param_draws(env, n: int, seed: int) -> np.ndarray:
+    """``(n, 5)`` log10 parameter sets drawn uniformly within the env's bounds (stable and unstable ones)."""
+    b = env.bounds
+    lo, hi = (np.array([getattr(b, k)[i] for k in envs.PARAM_NAMES]) for i in (0, 1))
+    return np.random.default_rng(seed).uniform(lo, hi, (n, len(lo)))
 
 
 def _assert_same(ref: dict, got: dict, what: str) -> None:

@@ -5,18 +5,175 @@ format (docs/DATASET.md), the MobileNetV2 model, training/evaluation loops, the 
 Public API only; each topic lives in a ``_``-prefixed module that declares its ``__all__``.
 """
 
-from ._contact import *  # noqa: F403
-from ._dataset import *  # noqa: F403
-from ._demo import *  # noqa: F403
-from ._elastica import *  # noqa: F403
-from ._labels import *  # noqa: F403
-from ._model import *  # noqa: F403
-from ._preprocess import *  # noqa: F403
-from ._preprocess_device import *  # noqa: F403
-from ._recipe import *  # noqa: F403
-from ._runtime import *  # noqa: F403
-from ._sim import *  # noqa: F403
-from ._stream import *  # noqa: F403
-from ._stream_profiles import *  # noqa: F403
-from ._streamdata import *  # noqa: F403
-from ._train import *  # noqa: F403
+from ._contact import ContactState, ContactTable, elastica_quad
+from ._dataset import (
+    DATASET_FORMAT,
+    DATASET_VERSION,
+    SPLITS,
+    UNITS,
+    DatasetError,
+    DatasetWriter,
+    KnifeDataset,
+    assign_splits,
+    camera_meta,
+    dataset_hash,
+    load_dataset,
+    read_meta,
+    validate_meta,
+)
+from ._demo import demo_step
+from ._elastica import ElasticaResult, elastica_tip, linear_tip
+from ._labels import LABEL_MODELS, LabelParams, ProfileFit, depth_to_points, labels_from_depth, labels_from_points
+from ._model import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    LABEL_KEYS,
+    KnifeNet,
+    LabelScaler,
+    ModelConfig,
+    build_model,
+    checkpoint_model_config,
+    compact_checkpoint,
+    imagenet_weights_path,
+    load_checkpoint,
+    load_weights,
+    pretrained_checkpoint,
+    save_checkpoint,
+    trainable_blocks,
+)
+from ._preprocess import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    PreprocessParams,
+    preprocess_batch,
+    preprocess_image,
+    preprocess_uint8,
+)
+from ._preprocess_device import DevicePreprocess, normalize_uint8
+from ._recipe import StreamRecipe, evaluate_sets, mae_table, run_stream_recipe
+from ._runtime import KnifeEstimate, KnifeEstimator, fold_batchnorm, load_torchscript_meta
+from ._sim import DEFAULT_CROP, PHI_MAX_DEG, CameraParams, KnifeParams, look_at_rotation, recommended_roi
+from ._stream import KnifeStream
+from ._stream_profiles import (
+    OOD_FAMILIES,
+    STREAM_PROFILES,
+    KnifeFamily,
+    SceneParams,
+    SensorParams,
+    StreamProfile,
+    stream_profile,
+)
+from ._streamdata import (
+    frame_camera_pose,
+    shared_states,
+    sim_dataset_meta,
+    sim_label_ranges,
+    stream_throughput,
+    write_stream_dataset,
+)
+from ._train import (
+    TrainConfig,
+    evaluate,
+    metrics_from_predictions,
+    plot_loss_curve,
+    plot_mae_vs_samples,
+    plot_pred_vs_true,
+    predict,
+    pretrain,
+    recalibrate_bn,
+    seed_everything,
+    train,
+    transfer,
+)
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CameraParams",
+    "ContactState",
+    "ContactTable",
+    "DATASET_FORMAT",
+    "DATASET_VERSION",
+    "DEFAULT_CROP",
+    "DatasetError",
+    "DatasetWriter",
+    "DevicePreprocess",
+    "ElasticaResult",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "KnifeDataset",
+    "KnifeEstimate",
+    "KnifeEstimator",
+    "KnifeFamily",
+    "KnifeNet",
+    "KnifeParams",
+    "KnifeStream",
+    "LABEL_KEYS",
+    "LABEL_MODELS",
+    "LabelParams",
+    "LabelScaler",
+    "ModelConfig",
+    "OOD_FAMILIES",
+    "PHI_MAX_DEG",
+    "PreprocessParams",
+    "ProfileFit",
+    "SPLITS",
+    "STREAM_PROFILES",
+    "SceneParams",
+    "SensorParams",
+    "StreamProfile",
+    "StreamRecipe",
+    "TrainConfig",
+    "UNITS",
+    "assign_splits",
+    "build_model",
+    "camera_meta",
+    "checkpoint_model_config",
+    "compact_checkpoint",
+    "dataset_hash",
+    "demo_step",
+    "depth_to_points",
+    "elastica_quad",
+    "elastica_tip",
+    "evaluate",
+    "evaluate_sets",
+    "fold_batchnorm",
+    "frame_camera_pose",
+    "imagenet_weights_path",
+    "labels_from_depth",
+    "labels_from_points",
+    "linear_tip",
+    "load_checkpoint",
+    "load_dataset",
+    "load_torchscript_meta",
+    "load_weights",
+    "look_at_rotation",
+    "mae_table",
+    "metrics_from_predictions",
+    "normalize_uint8",
+    "plot_loss_curve",
+    "plot_mae_vs_samples",
+    "plot_pred_vs_true",
+    "predict",
+    "preprocess_batch",
+    "preprocess_image",
+    "preprocess_uint8",
+    "pretrain",
+    "pretrained_checkpoint",
+    "read_meta",
+    "recalibrate_bn",
+    "recommended_roi",
+    "run_stream_recipe",
+    "save_checkpoint",
+    "seed_everything",
+    "shared_states",
+    "sim_dataset_meta",
+    "sim_label_ranges",
+    "stream_profile",
+    "stream_throughput",
+    "train",
+    "trainable_blocks",
+    "transfer",
+    "validate_meta",
+    "write_stream_dataset",
+]

@@ -21,9 +21,9 @@ from ._dataset import (
     read_meta,
     validate_meta,
 )
-from ._demo import demo_step
+from ._demo import knife_demo_step
 from ._elastica import ElasticaResult, elastica_tip, linear_tip
-from ._labels import LABEL_MODELS, LabelParams, ProfileFit, depth_to_points, labels_from_depth, labels_from_points
+from ._labels import LABEL_MODELS, LabelParams, ProfileFit, depth_to_mount_points, labels_from_depth, labels_from_points
 from ._model import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -131,8 +131,8 @@ __all__ = [
     "checkpoint_model_config",
     "compact_checkpoint",
     "dataset_hash",
-    "demo_step",
-    "depth_to_points",
+    "knife_demo_step",
+    "depth_to_mount_points",
     "elastica_quad",
     "elastica_tip",
     "evaluate",

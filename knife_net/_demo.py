@@ -15,12 +15,12 @@ from ._runtime import KnifeEstimator
 from ._stream import KnifeStream
 from ._train import metrics_from_predictions, plot_pred_vs_true
 
-__all__ = ["demo_step"]
+__all__ = ["knife_demo_step"]
 
 log = logging.getLogger(__name__)
 
 
-def demo_step(
+def knife_demo_step(
     device: str | Device | None = "cpu", out_dir: str | Path = ".", n_states: int = 48, seed: int = 2024
 ) -> dict:
     """Render ``2 · n_states`` new frames of the target knife, estimate their shapes with the shipped checkpoint.

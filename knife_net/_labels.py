@@ -44,7 +44,14 @@ import numpy as np
 
 from cfw_learn import Config
 
-__all__ = ["LABEL_MODELS", "LabelParams", "ProfileFit", "depth_to_points", "labels_from_depth", "labels_from_points"]
+__all__ = [
+    "LABEL_MODELS",
+    "LabelParams",
+    "ProfileFit",
+    "depth_to_mount_points",
+    "labels_from_depth",
+    "labels_from_points",
+]
 
 LABEL_MODELS = ("arc", "zx")
 """Curve models of :class:`LabelParams` (see the module docstring)."""
@@ -156,7 +163,7 @@ class ProfileFit:
 
 
 # ------------------------------------------------------------------------------------------------ the cloud
-def depth_to_points(
+def depth_to_mount_points(
     depth: np.ndarray, K: np.ndarray, T_mount_cam: np.ndarray, depth_scale_mm: float = 1.0
 ) -> np.ndarray:
     """Back-project a depth image into the mount frame.
@@ -559,6 +566,6 @@ def labels_from_depth(
     """
     p = params or LabelParams()
     p.validate()
-    pts = depth_to_points(depth, K, T_mount_cam, depth_scale_mm)
+    pts = depth_to_mount_points(depth, K, T_mount_cam, depth_scale_mm)
     quantum = depth_scale_mm if np.issubdtype(np.asarray(depth).dtype, np.integer) else 0.0
     return labels_from_points(pts, length_mm, thickness_mm, p, T_mount_cam, quantum)

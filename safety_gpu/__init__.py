@@ -17,7 +17,7 @@ from ._bench import BenchConfig, format_bench, run_bench
 from ._calibration import SensorCalibration, calibrate_sensor, depth_to_points, robot_cloud
 from ._camera import Intrinsics, check_pose, look_at
 from ._collision import CollisionBuffers, SSMZones, check_collision
-from ._demo import demo_step
+from ._demo import safety_demo_step
 from ._geometry import RASTER_EPS, WorldCapsules, capsule_box_distance, float32_error_bound
 from ._grid import (
     COUNTERS,
@@ -34,10 +34,10 @@ from ._monitor import MonitorConfig, SafetyMonitor, SafetyResult, StopReason
 from ._robot_volume import RobotVolume, SweepInstances, sweep_bits, sweep_instances
 from ._scenario import (
     CellTiming,
+    ObstacleScene,
     PathMotion,
     PathSampler,
     RunRecord,
-    Scene,
     lin_path,
     simulate_run,
     solve_ik,
@@ -83,7 +83,7 @@ __all__ = [
     "SafetyMonitor",
     "SafetyResult",
     "SensorCalibration",
-    "Scene",
+    "ObstacleScene",
     "SeparationParams",
     "StopReason",
     "StudyConfig",
@@ -99,7 +99,7 @@ __all__ = [
     "check_pose",
     "decode_bits",
     "default_grid",
-    "demo_step",
+    "safety_demo_step",
     "depth_to_points",
     "float32_error_bound",
     "format_bench",

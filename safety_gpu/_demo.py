@@ -12,7 +12,9 @@ from ._table52 import Table52Config, reproduce_table52
 log = logging.getLogger(__name__)
 
 
-def demo_step(device: str | Device = "cpu", out_dir: str | Path = ".", rerun_path: str | Path | None = None) -> dict:
+def safety_demo_step(
+    device: str | Device = "cpu", out_dir: str | Path = ".", rerun_path: str | Path | None = None
+) -> dict:
     """Run Table 5.2 at ``q̇0 × 1.0`` and ``× 3.0`` (160×120 camera) and write ``safety_demo.json``.
 
     Args:

@@ -318,7 +318,7 @@ def default_cameras(n: int, width: int, height: int, hfov_deg: float, rate_hz: f
     ]
 
 
-class Scene:
+class ObstacleScene:
     """Obstacles: static boxes and optionally one mover (e.g. a :class:`~safety_gpu.Person`) on a device.
 
     Args:
@@ -377,7 +377,7 @@ class RunRecord:
 
 
 def simulate_run(monitor: SafetyMonitor, path: PathSampler, motion: PathMotion, cameras: list[DepthCamera],
-                 scene: Scene, timing: CellTiming, rng: np.random.Generator, max_time: float,
+                 scene: ObstacleScene, timing: CellTiming, rng: np.random.Generator, max_time: float,
                  speed_scaling: bool = False, tracker: Callable[[float], float] | None = None,
                  utilization_every: int = 10, recorder=None) -> RunRecord:  # fmt: skip
     """One run: cameras → the monitor every detection cycle → decisions act on the robot → rest → measure.

@@ -37,9 +37,9 @@ from ._monitor import MonitorConfig, SafetyMonitor
 from ._robot_volume import RobotVolume
 from ._scenario import (
     CellTiming,
+    ObstacleScene,
     PathMotion,
     PathSampler,
-    Scene,
     default_cameras,
     lin_path,
     simulate_run,
@@ -390,7 +390,7 @@ def run_study(cfg: StudyConfig, device="cpu", progress: Callable | None = None) 
             continue
         v = tcp_speed_limit(rig.q_path, rig.sweep.s, scale * np.asarray(eff.base_joint_speeds))
         motion = PathMotion(v, ramp, eff.timing.brake_ramp_s, float(rig.sweep.s[-1]))
-        scene = Scene(boxes, mover, dev)
+        scene = ObstacleScene(boxes, mover, dev)
         tracker = None
         if mover is not None:
             bias = 1.0 + rng.uniform(0.0, eff.tracker_bias)

@@ -24,9 +24,9 @@ from ._monitor import MonitorConfig, SafetyMonitor
 from ._robot_volume import RobotVolume
 from ._scenario import (
     CellTiming,
+    ObstacleScene,
     PathMotion,
     PathSampler,
-    Scene,
     default_cameras,
     lin_path,
     simulate_run,
@@ -233,7 +233,7 @@ class Experiment:
         self.volume = self.sweep.volume
         self.path = PathSampler(self.q_path, self.sweep.s)
         self.obstacle = [Box.from_bounds(cfg.obstacle_lo, cfg.obstacle_hi)]
-        self.scene = Scene(self.obstacle, device=self.device)
+        self.scene = ObstacleScene(self.obstacle, device=self.device)
         self.cameras = default_cameras(cfg.n_cameras, cfg.camera_width, cfg.camera_height, cfg.camera_hfov_deg,
                                        cfg.camera_rate_hz, cfg.camera_latency_s, cfg.camera_noise_m)  # fmt: skip
         # The trajectory's largest acceleration: the fastest speed's start ramp.

@@ -18,7 +18,7 @@ from knife_net import (
     KnifeParams,
     KnifeStream,
     LabelParams,
-    depth_to_points,
+    depth_to_mount_points,
     elastica_tip,
     frame_camera_pose,
     labels_from_depth,
@@ -221,7 +221,7 @@ def test_full_frame_matches_ground_truth(full_frames):
 def test_depth_to_points_plane():
     K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
     depth = np.full((48, 64), 500.0)
-    pts = depth_to_points(depth, K, np.eye(4))
+    pts = depth_to_mount_points(depth, K, np.eye(4))
     np.testing.assert_allclose(pts[:, 2], 500.0)
     np.testing.assert_allclose(pts[0, :2], [(0 - 32) * 5.0, (0 - 24) * 5.0])
 
@@ -254,7 +254,7 @@ def test_bad_input_is_rejected_by_name(full_frames):
         with pytest.raises(ValueError, match=match):
             labels_from_depth(**{**base, **change})
     no_clamp = d0.copy()
-    pts = depth_to_points(no_clamp, K, T)
+    pts = depth_to_mount_points(no_clamp, K, T)
     v, u = np.nonzero(no_clamp > 0)
     no_clamp[v[pts[:, 0] < 1.0], u[pts[:, 0] < 1.0]] = 0  # cut the clamp out of the view
     with pytest.raises(ValueError, match="discontinuity|clamp"):

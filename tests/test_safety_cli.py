@@ -1,5 +1,5 @@
 """Smoke tests of ``cfw safety reproduce / scenarios / bench``, ``cfw reproduce table5.2`` (subprocess, CPU) and
-of ``demo_step``."""
+of ``safety_demo_step``."""
 
 from __future__ import annotations
 
@@ -90,8 +90,8 @@ def test_bench_tiny(tmp_path):
 
 
 def test_demo_step(tmp_path):
-    from safety_gpu import demo_step
+    from safety_gpu import safety_demo_step
 
-    m = demo_step("cpu", tmp_path, tmp_path / "demo.rrd")
+    m = safety_demo_step("cpu", tmp_path, tmp_path / "demo.rrd")
     assert len(m["stop_distance_cm"]) == 2 and m["never_below_separation"]
     assert (tmp_path / "safety_demo.json").is_file() and (tmp_path / "demo.rrd").is_file()

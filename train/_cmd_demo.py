@@ -138,7 +138,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         import safety_gpu
 
         log.info("safety step: Table 5.2 at two speeds (dynamic swept volume, simulated depth camera)")
-        safety = safety_gpu.demo_step(ctx.device, ctx.out, ctx.out / "safety_demo.rrd")
+        safety = safety_gpu.safety_demo_step(ctx.device, ctx.out, ctx.out / "safety_demo.rrd")
 
     tuning = None
     if cfg.tuning:
@@ -152,7 +152,7 @@ def demo(cfg: DemoConfig, ctx: RunContext) -> dict:
         import knife_net
 
         log.info("knife step: the shipped estimator on freshly rendered frames of the target knife")
-        knife = knife_net.demo_step(ctx.device, ctx.out)
+        knife = knife_net.knife_demo_step(ctx.device, ctx.out)
 
     return {
         "tool": cfg.tool,

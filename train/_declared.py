@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "control servo": ("_cmd_control", "Table 6.2: joint identification, PD design, drill-tip deviation (Fig 6.11)"),
     "control dmp": ("_cmd_control", "drilling DMP (Eq 4.21-4.23) on a peck-drilling demonstration"),
     "knife make-dataset": (
-        "_cmd_knife",
+        "_cmd_knife_data",
         "simulated RGB-D knife dataset of a stream profile (target, family, OOD families)",
     ),
     "knife pretrain": ("_cmd_knife", "train every layer on a broad synthetic source set"),
@@ -39,11 +39,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "train the estimator: --stream (the one-command recipe on device-rendered frames), or on a dataset",
     ),
     "knife eval": (
-        "_cmd_knife",
+        "_cmd_knife_eval",
         "MAE/p95/R² of a checkpoint on a split and per OOD family, predicted-vs-true PNGs, predictions.csv",
     ),
     "knife bench": (
-        "_cmd_knife",
+        "_cmd_knife_eval",
         "estimator latency/throughput (CPU batch 1, CUDA graph, batched) and simulator images/s",
     ),
     "plaster run": (

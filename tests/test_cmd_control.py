@@ -15,6 +15,7 @@ import pytest
 import controllers as ctl
 from cfw_learn import resolve_device
 from train import _cmd_control as cc
+from train import _cmd_control_drill as cd
 from train._command import RunContext
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -47,7 +48,7 @@ def test_control_stability_quick_in_process(tmp_path):
 
 def test_control_servo_quick_in_process(tmp_path):
     ctx = _ctx(tmp_path, "control servo")
-    m = cc.servo(cc.ServoConfig(quick=True), ctx)
+    m = cd.servo(cd.ServoConfig(quick=True), ctx)
     assert all((ctx.out / f).read_bytes()[:8] == PNG for f in m["files"])
     for joint, r in m["joints"].items():
         assert r["rel_error"]["K"] < 0.02 and r["rel_error"]["2zeta/omega_n"] < 0.02, joint
@@ -59,7 +60,7 @@ def test_control_servo_quick_in_process(tmp_path):
 
 def test_control_dmp_quick_in_process(tmp_path):
     ctx = _ctx(tmp_path, "control dmp")
-    m = cc.dmp(cc.DMPConfig(quick=True), ctx)
+    m = cd.dmp(cd.DMPConfig(quick=True), ctx)
     assert (ctx.out / "dmp_drilling.png").read_bytes()[:8] == PNG
     for name, r in m["targets"].items():
         assert r["final_rel_error"] < 0.005, name
@@ -69,9 +70,9 @@ def test_configs_reject_bad_values():
     with pytest.raises(ValueError, match="stiffness_ratio"):
         cc.StabilityConfig(stiffness_ratio=0.5).validate()
     with pytest.raises(ValueError, match="noise"):
-        cc.ServoConfig(noise=0.0).validate()
+        cd.ServoConfig(noise=0.0).validate()
     with pytest.raises(ValueError, match="targets_mm"):
-        cc.DMPConfig(targets_mm=(-1.0,)).validate()
+        cd.DMPConfig(targets_mm=(-1.0,)).validate()
 
 
 def test_cfw_control_stability_subprocess(tmp_path):

@@ -27,8 +27,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("_cmd_info", "versions, devices found, Warp kernel cache"),
     "bench envs": ("_cmd_bench", "env-steps/s: batched analytic and MuJoCo Warp envs vs a Python loop and MuJoCo C"),
     "control stability": ("_cmd_control", "3-mass contact model: root loci, K_f,max per case, step responses"),
-    "control servo": ("_cmd_control", "Table 6.2: joint identification, PD design, drill-tip deviation (Fig 6.11)"),
-    "control dmp": ("_cmd_control", "drilling DMP (Eq 4.21-4.23) on a peck-drilling demonstration"),
+    "control servo": (
+        "_cmd_control_drill",
+        "Table 6.2: joint identification, PD design, drill-tip deviation (Fig 6.11)",
+    ),
+    "control dmp": ("_cmd_control_drill", "drilling DMP (Eq 4.21-4.23) on a peck-drilling demonstration"),
     "knife make-dataset": (
         "_cmd_knife_data",
         "simulated RGB-D knife dataset of a stream profile (target, family, OOD families)",

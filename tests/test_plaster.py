@@ -75,9 +75,9 @@ def test_the_loop_runs_with_rendering_and_a_tiny_estimator():
 
 def test_the_rotational_preset_gives_the_thesis_inner_loop():
     """``cfw plaster identify``: ω_n and ζ of the closed inner loop within ±20 % of Eq 6.18's 15.25 rad/s, 0.79."""
-    from train.experiments import plastering
+    from train.experiments import _plaster_design
 
-    r = plastering.identify(envs.PlasterConfig(), "cpu")
+    r = _plaster_design.identify(envs.PlasterConfig(), "cpu")
     assert abs(r["omega_n"] / 15.25 - 1) <= 0.2 and abs(r["zeta"] / 0.79 - 1) <= 0.2, r
     y, u = np.asarray(r["y"]), np.asarray(r["u"])
     assert r["rms"] < 0.03 * np.abs(u).max(), "the second-order fit explains the response"

@@ -15,6 +15,12 @@ from cfw_learn import Config, atomic_write_json, check
 from ._command import RunContext, command
 
 
+def _design():
+    from .experiments import _plaster_design
+
+    return _plaster_design
+
+
 def _x():
     from .experiments import plastering
 
@@ -77,7 +83,7 @@ class IdentifyConfig(Config):
 @command("plaster identify", IdentifyConfig)
 def identify(cfg: IdentifyConfig, ctx: RunContext) -> dict:
     """Fit and report next to the thesis's 1.63 / 15.25 rad/s / 0.79."""
-    r = _x().identify(cfg.cell, ctx.device, cfg.step_deg, cfg.seconds)
+    r = _design().identify(cfg.cell, ctx.device, cfg.step_deg, cfg.seconds)
     atomic_write_json(ctx.path("identify.json"), r)
     _plot_identify(r, ctx.path("identify.png"))
     t = r["thesis"]
@@ -131,8 +137,8 @@ class DesignConfig(Config):
 @command("plaster design", DesignConfig)
 def design(cfg: DesignConfig, ctx: RunContext) -> dict:
     """Design; prints the gains to put into ``cell.kp`` / ``cell.ki``."""
-    plant = cfg.plant or _x().identify(cfg.cell, ctx.device)
-    d = _x().design(plant, cfg.cell, cfg.overshoot, cfg.settling, cfg.band)
+    plant = cfg.plant or _design().identify(cfg.cell, ctx.device)
+    d = _design().design(plant, cfg.cell, cfg.overshoot, cfg.settling, cfg.band)
     (sys.stderr if ctx.json else sys.stdout).write(f"kp {d['kp']:.4f}, ki {d['ki']:.4f} 1/s\n")
     return {"plant": {k: plant[k] for k in ("gain", "omega_n", "zeta") if k in plant}, **d}
 
@@ -159,7 +165,7 @@ class PlasterBenchConfig(Config):
 @command("plaster bench", PlasterBenchConfig)
 def bench(cfg: PlasterBenchConfig, ctx: RunContext) -> dict:
     """Time the rows; write ``plaster_bench.json``."""
-    rows = _x().bench(ctx.device, cfg.modes, cfg.worlds, cfg.seconds, cfg.checkpoint, cfg.graph)
+    rows = _design().bench(ctx.device, cfg.modes, cfg.worlds, cfg.seconds, cfg.checkpoint, cfg.graph)
     atomic_write_json(ctx.path("plaster_bench.json"), {"rows": rows})
     for r in rows:
         (sys.stderr if ctx.json else sys.stdout).write(

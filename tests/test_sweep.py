@@ -28,7 +28,7 @@ SWEEP = {
     },  # fmt: skip
     "space": {"cem_init_std": {"uniform": [0.1, 0.8]}, "env.sensor.noise_std": {"choice": [0.05, 0.2]}},
     "seeds": [0, 1],
-    "metric": "per_stiffness.0.metrics.settling_time",
+    "metric": "per_stiffness.0.metrics.steady_state_error",  # finite at this tiny budget (settling may be inf)
     "mode": "min",
     "samples": 2,
     "max_concurrent": 2,

@@ -89,8 +89,12 @@ def tune(args: argparse.Namespace) -> dict:
              runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})  # fmt: skip
     gpu = 1.0 if dev == "cuda" else 0.0
     try:
-        with ShardPool(functools.partial(envs.PinnedWorlds, dev), gpus_per_worker=gpu, cpus_per_worker=1.0 - gpu,
-                       workers=max(args.gpus)) as pool:  # fmt: skip
+        with ShardPool(
+            functools.partial(envs.PinnedWorlds, dev),
+            gpus_per_worker=gpu,
+            cpus_per_worker=1.0 - gpu,
+            workers=max(args.gpus),
+        ) as pool:
             for n in args.gpus:
                 run = functools.partial(pool.map, workers=n)
                 ev = envs.ShardedEvaluate(run, workers=n, shard_worlds=args.shard)

@@ -217,9 +217,16 @@ def _fd_funcs(precision: str) -> SimpleNamespace:
 
     @wp.func
     def accelerations(
-        Z: mat63, P: mat63, M: vec6, C: mat63, Iw: mat69, p_tcp: vec3, qd_in: wp.array2d(dtype=scalar),
-        wrench_in: wp.array2d(dtype=scalar), w: int,
-    ):  # fmt: skip
+        Z: mat63,
+        P: mat63,
+        M: vec6,
+        C: mat63,
+        Iw: mat69,
+        p_tcp: vec3,
+        qd_in: wp.array2d(dtype=scalar),
+        wrench_in: wp.array2d(dtype=scalar),
+        w: int,
+    ):
         qd = vec6()
         wr = vec6()
         for i in range(6):

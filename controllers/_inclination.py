@@ -492,8 +492,16 @@ class InclinationPI:
         device, dtype: Of the state (default: a gain tensor's, else CPU float64).
     """
 
-    def __init__(self, kp: Any, ki: Any, n_worlds: int | None = None, dt: float = 0.01, u_max: Any = INCLINATION_U_MAX,
-                 device=None, dtype=None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        kp: Any,
+        ki: Any,
+        n_worlds: int | None = None,
+        dt: float = 0.01,
+        u_max: Any = INCLINATION_U_MAX,
+        device=None,
+        dtype=None,
+    ) -> None:
         ref = next((v for v in (kp, ki) if isinstance(v, torch.Tensor)), None)
         if n_worlds is None:
             if ref is None or ref.ndim != 1:
@@ -575,9 +583,17 @@ class KalmanUpsampler:
         device, dtype: Of the state.
     """
 
-    def __init__(self, n_worlds: int, dt: float = 0.01, meas_std: Any = KNIFE_MEAS_STD,
-                 process_psd: Any = KNIFE_PROCESS_PSD, init_vel_std: Any = None, n_channels: int = 3,
-                 device=None, dtype=torch.float64) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n_worlds: int,
+        dt: float = 0.01,
+        meas_std: Any = KNIFE_MEAS_STD,
+        process_psd: Any = KNIFE_PROCESS_PSD,
+        init_vel_std: Any = None,
+        n_channels: int = 3,
+        device=None,
+        dtype=torch.float64,
+    ) -> None:
         if not (isinstance(n_worlds, int) and n_worlds >= 1):
             raise ValueError(f"n_worlds = {n_worlds!r}: expected an integer >= 1")
         if not (isinstance(n_channels, int) and n_channels >= 1):

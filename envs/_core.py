@@ -210,8 +210,17 @@ class ContactBatch:
         m = mask
         for t in (self.F_meas,):
             t.masked_fill_(m[:, None], 0.0)
-        for t in (self.F_true, self.F_prev, self.v_n, self.path_err, self.peak, self.ss_sum, self.ret, self.dev_mid,
-                  self.dev_end):  # fmt: skip
+        for t in (
+            self.F_true,
+            self.F_prev,
+            self.v_n,
+            self.path_err,
+            self.peak,
+            self.ss_sum,
+            self.ret,
+            self.dev_mid,
+            self.dev_end,
+        ):
             t.masked_fill_(m, 0.0)
         for t in (self.t, self.last_out, self.last_out_tight, self.ss_n, self.losses, self.invalid):
             t.masked_fill_(m, 0)

@@ -141,10 +141,23 @@ class PlasterConfig(Config):
         super().validate()
         check(self.estimator in ESTIMATORS, "estimator", self.estimator, f"one of {ESTIMATORS}")
         check(self.camera_rate_hz == 30.0, "camera_rate_hz", self.camera_rate_hz, "30 (the 100 ms pattern)")
-        for k in ("duration_s", "path_speed_mm_s", "step_width_mm", "press_mm", "target_force_n", "force_pi_scale",
-                  "servo_omega",
-                  "servo_zeta", "stiffness", "damping", "mass", "rot_stiffness", "rot_damping", "rot_inertia",
-                  "pt1_time_constant_s"):  # fmt: skip
+        for k in (
+            "duration_s",
+            "path_speed_mm_s",
+            "step_width_mm",
+            "press_mm",
+            "target_force_n",
+            "force_pi_scale",
+            "servo_omega",
+            "servo_zeta",
+            "stiffness",
+            "damping",
+            "mass",
+            "rot_stiffness",
+            "rot_damping",
+            "rot_inertia",
+            "pt1_time_constant_s",
+        ):
             v = getattr(self, k)
             check(isinstance(v, int | float) and math.isfinite(v) and v > 0, k, v, "a finite number > 0")
         for k in ("step_height_mm", "friction", "ft_noise_n", "kp", "ki", "initial_error_deg"):
@@ -576,9 +589,16 @@ class PlasterBatch:
         ang = self._theta_mount  # mount inclination (rad): its rate is the flange's about the axis
         rate = (ang - self._prev_angle) / 0.01
         self._prev_angle.copy_(ang)
-        for k, v in (("incl", incl), ("incl_est", incl_est), ("err_est", torch.rad2deg(err)), ("tip_s", d @ self.t),
-                     ("tip_n", d @ self.n), ("normal_n", self.normal_n), ("rate", rate),
-                     ("in_contact", self.in_contact.double())):  # fmt: skip
+        for k, v in (
+            ("incl", incl),
+            ("incl_est", incl_est),
+            ("err_est", torch.rad2deg(err)),
+            ("tip_s", d @ self.t),
+            ("tip_n", d @ self.n),
+            ("normal_n", self.normal_n),
+            ("rate", rate),
+            ("in_contact", self.in_contact.double()),
+        ):
             self.log[k].index_copy_(0, i[None], v[None])
         self.log_i += 1
         bad = (

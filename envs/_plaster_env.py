@@ -144,8 +144,13 @@ class PlasteringEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, config: PlasterConfig | None = None, device: str | None = "cpu",
-                 action_mode: str = "inclination", **batch_kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self,
+        config: PlasterConfig | None = None,
+        device: str | None = "cpu",
+        action_mode: str = "inclination",
+        **batch_kwargs: Any,
+    ) -> None:
         self._v = PlasteringVectorEnv(1, config, device, action_mode, "numpy", **batch_kwargs)
         self.observation_space = self._v.single_observation_space
         self.action_space = self._v.single_action_space

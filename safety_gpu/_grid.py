@@ -435,8 +435,14 @@ def prepare_points(occ: Occupancy, points, T_world_sensor=None) -> tuple:
     return wp.array(np.ascontiguousarray(p, dtype=np.float32), dtype=wp.vec3, device=dev), T
 
 
-def launch_points(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
-                  self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+def launch_points(
+    occ: Occupancy,
+    prepared: tuple,
+    sensor: int,
+    self_capsules: WorldCapsules | None = None,
+    self_row: int = 0,
+    margin: float = 0.0,
+) -> int:
     """Voxelize a cloud from :func:`prepare_points`; returns its point count."""
     dev = occ.device.warp
     s = occ.check_sensor(sensor)
@@ -580,8 +586,15 @@ def voxelize_depth(
     return launch_depth(occ, prepared, sensor, self_capsules, self_row, margin)
 
 
-def prepare_depth(occ: Occupancy, depth, intrinsics: Intrinsics, T_world_cam, depth_scale: float = 1.0,
-                  min_range: float = 0.05, max_range: float = 10.0) -> tuple:  # fmt: skip
+def prepare_depth(
+    occ: Occupancy,
+    depth,
+    intrinsics: Intrinsics,
+    T_world_cam,
+    depth_scale: float = 1.0,
+    min_range: float = 0.05,
+    max_range: float = 10.0,
+) -> tuple:
     """Validate a depth frame, its pose and ranges and put the image on ``occ``'s device (no kernel launch)."""
     dev = occ.device.warp
     img = depth_array(depth, intrinsics, dev)
@@ -599,8 +612,14 @@ def prepare_depth(occ: Occupancy, depth, intrinsics: Intrinsics, T_world_cam, de
     return img, wp.vec4(*intrinsics.as_vec4()), T, depth_scale, min_range, max_range
 
 
-def launch_depth(occ: Occupancy, prepared: tuple, sensor: int, self_capsules: WorldCapsules | None = None,
-                 self_row: int = 0, margin: float = 0.0) -> int:  # fmt: skip
+def launch_depth(
+    occ: Occupancy,
+    prepared: tuple,
+    sensor: int,
+    self_capsules: WorldCapsules | None = None,
+    self_row: int = 0,
+    margin: float = 0.0,
+) -> int:
     """Voxelize a depth frame from :func:`prepare_depth`; returns its pixel count."""
     dev = occ.device.warp
     s = occ.check_sensor(sensor)

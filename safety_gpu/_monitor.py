@@ -151,8 +151,15 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.separation, SeparationParams) or not isinstance(self.ssm, SSMZones):
             raise ValueError("MonitorConfig.separation / .ssm must be SeparationParams / SSMZones")
-        for name in ("max_sensor_age_s", "self_margin_m", "limit_tolerance_rad", "speed_tolerance",
-                     "reverse_speed_mps", "reverse_distance_m", "min_valid_fraction"):  # fmt: skip
+        for name in (
+            "max_sensor_age_s",
+            "self_margin_m",
+            "limit_tolerance_rad",
+            "speed_tolerance",
+            "reverse_speed_mps",
+            "reverse_distance_m",
+            "min_valid_fraction",
+        ):
             v = finite_scalar(getattr(self, name), f"monitor.{name}", "a finite number in [0, 10]")
             if not 0 <= v <= 10:
                 raise ValueError(f"monitor.{name} = {v!r}: expected a finite number in [0, 10]")
@@ -386,8 +393,9 @@ class SafetyMonitor:
         record_hits: Keep a bitmap of colliding voxels (for visualization) — costs a memset per check.
     """
 
-    def __init__(self, sweep: TrajectorySweep, n_sensors: int = 1, config: MonitorConfig | None = None,
-                 record_hits: bool = False):  # fmt: skip
+    def __init__(
+        self, sweep: TrajectorySweep, n_sensors: int = 1, config: MonitorConfig | None = None, record_hits: bool = False
+    ):
         if not isinstance(sweep, TrajectorySweep):
             raise ValueError(f"sweep must be a TrajectorySweep, got {type(sweep).__name__}")
         if config is not None and not isinstance(config, MonitorConfig):
@@ -487,9 +495,18 @@ class SafetyMonitor:
         self._fault[s] = None
         return True
 
-    def update_depth(self, sensor: int, depth, intrinsics: Intrinsics, T_world_cam, t_capture: float,
-                     q_capture=None, depth_scale: float = 1.0, min_range: float = 0.05,
-                     max_range: float = 10.0) -> bool:  # fmt: skip
+    def update_depth(
+        self,
+        sensor: int,
+        depth,
+        intrinsics: Intrinsics,
+        T_world_cam,
+        t_capture: float,
+        q_capture=None,
+        depth_scale: float = 1.0,
+        min_range: float = 0.05,
+        max_range: float = 10.0,
+    ) -> bool:
         """Replace one sensor's voxels with a depth image (see :func:`~safety_gpu.voxelize_depth`).
 
         Args:

@@ -54,7 +54,7 @@ class Recorder:
                 half_sizes=[b.half_size for b in boxes],
                 colors=[(150, 150, 150, 255)],
                 fill_mode=rr.components.FillMode.MajorWireframe,
-            ),  # fmt: skip
+            ),
             static=True,
         )
         eyes = np.array([c.pose[:3, 3] for c in exp.cameras])

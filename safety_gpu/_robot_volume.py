@@ -448,8 +448,18 @@ class InstanceLayout:
         self.col_start = wp.array(start[:-1].astype(np.int32), dtype=wp.int32, device=device)
 
 
-def raster_launch(grid: VoxelGrid, inst: SweepInstances, lay: InstanceLayout, mode: str, i0: int, i1: int,
-                  device: str, outputs: list, seg: int = 0, runs_capacity: int = 0) -> None:  # fmt: skip
+def raster_launch(
+    grid: VoxelGrid,
+    inst: SweepInstances,
+    lay: InstanceLayout,
+    mode: str,
+    i0: int,
+    i1: int,
+    device: str,
+    outputs: list,
+    seg: int = 0,
+    runs_capacity: int = 0,
+) -> None:
     """Launch the rasterizer over instances ``[i0, i1)`` (one launch; ``outputs`` per :func:`_raster_kernel`)."""
     c0, c1 = int(lay.col_start_np[i0]), int(lay.col_start_np[i1])
     if c1 <= c0:

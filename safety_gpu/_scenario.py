@@ -42,8 +42,14 @@ log = logging.getLogger(__name__)
 _TCP = FRAMES.index("tcp")
 
 
-def solve_ik(volume: RobotVolume, T_target: np.ndarray, q_seed: np.ndarray, iters: int = 100,
-             tol: float = 1e-10, damping: float = 1e-4) -> np.ndarray:  # fmt: skip
+def solve_ik(
+    volume: RobotVolume,
+    T_target: np.ndarray,
+    q_seed: np.ndarray,
+    iters: int = 100,
+    tol: float = 1e-10,
+    damping: float = 1e-4,
+) -> np.ndarray:
     """Damped least-squares IK of the tcp pose ``T_target`` ``(4, 4)`` from ``q_seed`` (float64).
 
     Raises:
@@ -299,8 +305,17 @@ class PathSampler:
 _EYES = ((1.9, 0.6, 1.5), (-0.4, 1.3, 1.7), (1.8, -1.4, 1.6), (-0.6, -1.3, 1.8))
 
 
-def default_cameras(n: int, width: int, height: int, hfov_deg: float, rate_hz: float, latency_s: float,
-                    noise_m: float, target=(0.8, -0.15, 0.3), eyes=_EYES) -> list[DepthCamera]:  # fmt: skip
+def default_cameras(
+    n: int,
+    width: int,
+    height: int,
+    hfov_deg: float,
+    rate_hz: float,
+    latency_s: float,
+    noise_m: float,
+    target=(0.8, -0.15, 0.3),
+    eyes=_EYES,
+) -> list[DepthCamera]:
     """Up to ``len(eyes)`` cameras on stands around the cell, looking at ``target`` (staggered phases)."""
     if not 1 <= n <= len(eyes):
         raise ValueError(f"n_cameras = {n!r}: expected 1..{len(eyes)}")
@@ -313,7 +328,7 @@ def default_cameras(n: int, width: int, height: int, hfov_deg: float, rate_hz: f
             latency_s,
             phase_s=i / (n * rate_hz),
             noise_std_m=noise_m,
-        )  # fmt: skip
+        )
         for i, e in enumerate(eyes[:n])
     ]
 
@@ -376,10 +391,20 @@ class RunRecord:
     detection: SafetyResult | None
 
 
-def simulate_run(monitor: SafetyMonitor, path: PathSampler, motion: PathMotion, cameras: list[DepthCamera],
-                 scene: Scene, timing: CellTiming, rng: np.random.Generator, max_time: float,
-                 speed_scaling: bool = False, tracker: Callable[[float], float] | None = None,
-                 utilization_every: int = 10, recorder=None) -> RunRecord:  # fmt: skip
+def simulate_run(
+    monitor: SafetyMonitor,
+    path: PathSampler,
+    motion: PathMotion,
+    cameras: list[DepthCamera],
+    scene: Scene,
+    timing: CellTiming,
+    rng: np.random.Generator,
+    max_time: float,
+    speed_scaling: bool = False,
+    tracker: Callable[[float], float] | None = None,
+    utilization_every: int = 10,
+    recorder=None,
+) -> RunRecord:
     """One run: cameras → the monitor every detection cycle → decisions act on the robot → rest → measure.
 
     Args:
@@ -489,7 +514,7 @@ def simulate_run(monitor: SafetyMonitor, path: PathSampler, motion: PathMotion, 
             else "none"
             if started
             else f"blocked at start: {res.reason.value if res else 'no check'}"
-        ),  # fmt: skip
+        ),
         hit_capsule=det.hit_capsule if det is not None else None,
         t_detect_s=t_detect,
         S_v_at_detect_m=det.S_v if det is not None else math.nan,

@@ -170,7 +170,7 @@ class StudyConfig(Config):
     timing: CellTiming = dataclasses.field(
         default_factory=lambda: CellTiming(
             detect_cycle_s=(0.03, 0.05), detect_latency="cycle", robot_reaction_s=(0.004, 0.008), brake_spread=0.1
-        )  # fmt: skip
+        )
     )
     ssm: bool = True
     tracker_bias: float = 0.1

@@ -96,8 +96,14 @@ class SeparationParams:
     motion_aware: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("separation_m", "reaction_time_s", "stopping_time_s", "human_speed_mps", "sensing_time_s",
-                     "accel_bound_mps2"):  # fmt: skip
+        for name in (
+            "separation_m",
+            "reaction_time_s",
+            "stopping_time_s",
+            "human_speed_mps",
+            "sensing_time_s",
+            "accel_bound_mps2",
+        ):
             v = finite_scalar(getattr(self, name), f"separation.{name}", "a finite number in [0, 100]")
             if not 0 <= v <= 100:
                 raise ValueError(f"separation.{name} = {v!r}: expected a finite number in [0, 100]")
@@ -111,8 +117,12 @@ class SeparationParams:
         t = self.stop_duration_s
         if t is not None and finite_scalar(t, "separation.stop_duration_s", "None or a finite time >= 0 s") < 0:
             raise ValueError(f"separation.stop_duration_s = {t!r}: expected None or a finite time >= 0 s")
-        for name, allowed in (("formula", FORMULAS), ("speed_source", SPEED_SOURCES), ("metric", METRICS),
-                              ("protect", PROTECT)):  # fmt: skip
+        for name, allowed in (
+            ("formula", FORMULAS),
+            ("speed_source", SPEED_SOURCES),
+            ("metric", METRICS),
+            ("protect", PROTECT),
+        ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"separation.{name} = {getattr(self, name)!r}: expected one of {allowed}")
 
@@ -137,8 +147,9 @@ def _speed(v, name: str) -> float:
     return v
 
 
-def separation_distance(v_r: float, params: SeparationParams, accel_mps2: float = 0.0,
-                        human_speed_mps: float | None = None) -> float:  # fmt: skip
+def separation_distance(
+    v_r: float, params: SeparationParams, accel_mps2: float = 0.0, human_speed_mps: float | None = None
+) -> float:
     """``S_v`` (m) for a robot speed ``v_r`` (m/s): Eq 5.2 with ``v_reach = v_r + max(a, 0)·T_R``.
 
     Plus the human term for ``formula="iso"`` (``v_H`` = ``human_speed_mps`` or the params' default).
@@ -178,8 +189,9 @@ class TrajectorySweep:
         n_runs: Number of voxel runs; ``n_swept``: voxels touched by the whole trajectory.
     """
 
-    def __init__(self, grid: VoxelGrid, volume: RobotVolume, q_path, tol: float | None = None,
-                 path_tolerance: float = 0.002):  # fmt: skip
+    def __init__(
+        self, grid: VoxelGrid, volume: RobotVolume, q_path, tol: float | None = None, path_tolerance: float = 0.002
+    ):
         q = volume.model.check_q(q_path, "q_path")
         if q.ndim != 2 or q.shape[0] < 2:
             raise ValueError(f"q_path must have shape (N >= 2, {volume.model.dof}), got {q.shape}")
@@ -368,8 +380,9 @@ def _project(q_in: wp.array(dtype=float), path: wp.array2d(dtype=float), k: int)
 
 
 @wp.func
-def _deviation(q_in: wp.array(dtype=float), path: wp.array2d(dtype=float), lever: wp.array(dtype=float),
-               k: int, lam: float) -> float:  # fmt: skip
+def _deviation(
+    q_in: wp.array(dtype=float), path: wp.array2d(dtype=float), lever: wp.array(dtype=float), k: int, lam: float
+) -> float:
     # Σ_j R_j |q_j − q_path_j(λ)|: bounds how far any robot point is from its place on the path.
     dev = wp.float32(0.0)
     for j in range(6):
@@ -547,9 +560,19 @@ def _end_kernel(
 
 
 def launch_window(
-    sweep: TrajectorySweep, params: SeparationParams, q, qd, jac, frames, capsules, aux, istate, fstate,
-    reverse_speed: float = 0.01, reverse_distance: float = 0.01,
-) -> None:  # fmt: skip
+    sweep: TrajectorySweep,
+    params: SeparationParams,
+    q,
+    qd,
+    jac,
+    frames,
+    capsules,
+    aux,
+    istate,
+    fstate,
+    reverse_speed: float = 0.01,
+    reverse_distance: float = 0.01,
+) -> None:
     """Launch the window kernels (locate, pick, ``v_R``/``v_reach`` and ``S_v``, window end); no host sync.
 
     Args:

@@ -262,8 +262,9 @@ def _stats(d: np.ndarray) -> dict:
             "std_cm": float(d.std(ddof=1)) if d.size > 1 else 0.0, "std_pop_cm": float(d.std())}  # fmt: skip
 
 
-def reproduce_table52(cfg: Table52Config, device="cpu", rerun_path: str | Path | None = None,
-                      progress: Callable | None = None) -> dict:  # fmt: skip
+def reproduce_table52(
+    cfg: Table52Config, device="cpu", rerun_path: str | Path | None = None, progress: Callable | None = None
+) -> dict:
     """Run the approach experiment over speeds × repetitions; returns metrics (no thesis numbers).
 
     ``stop_distance_cm`` lists the runs in order (speed-major, repetitions inner); ``std_cm`` is the sample
@@ -346,7 +347,7 @@ def reproduce_table52(cfg: Table52Config, device="cpu", rerun_path: str | Path |
             "sweep_inflation_max_mm": 1e3 * float(exp.sweep.inflation.max()),
             "self_margin_m": eff.margin_self(),
             "camera_noise_m": eff.camera_noise_m,
-        },  # fmt: skip
+        },
         "workspace_utilization_dynamic_over_static": float(np.mean(util)) if util else None,
         "swept_voxels_static_total": exp.sweep.n_swept,
     }

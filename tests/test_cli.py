@@ -52,8 +52,17 @@ def test_demo_json_writes_outputs(tmp_path):
         k["test"]["n"] == k["frames"] == 96
         and np.isfinite([k["test"][c] for c in ("mae_dx_mm", "mae_dz_mm", "mae_dphi_deg")]).all()
     )
-    for name in ("config.yaml", "metrics.json", "demo.rrd", "kr10.xml", "kr10.urdf", "contact_force.png",
-                 "knife_pred_vs_true.png", "knife_frames.png", "knife_demo.json"):  # fmt: skip
+    for name in (
+        "config.yaml",
+        "metrics.json",
+        "demo.rrd",
+        "kr10.xml",
+        "kr10.urdf",
+        "contact_force.png",
+        "knife_pred_vs_true.png",
+        "knife_frames.png",
+        "knife_demo.json",
+    ):
         assert (out / name).is_file(), name
     assert yaml.safe_load((out / "config.yaml").read_text())["batch"] == 256
     from cfw_learn import viz

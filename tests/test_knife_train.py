@@ -139,9 +139,11 @@ def test_frozen_feature_cache_equals_running_the_frozen_blocks(toy_sets, tmp_pat
             torch.testing.assert_close(v, sb[k], rtol=1e-4, atol=1e-5, msg=k)
     # on-device augmentation or a cache bigger than the limit: the frozen blocks run every step
     for name, kw in (
-        ("aug", {"aug_noise": 0.01}), ("blur", {"aug_blur_px": 1.0}), ("blobs", {"aug_blobs": 4}),
+        ("aug", {"aug_noise": 0.01}),
+        ("blur", {"aug_blur_px": 1.0}),
+        ("blobs", {"aug_blobs": 4}),
         ("big", {"cache_frozen_gb": 1e-9}),
-    ):  # fmt: skip
+    ):
         run = transfer(dataclasses.replace(cfg, epochs=1, **kw), src, tr, None, tmp_path / name, progress=False)
         assert run["cached_frozen_blocks"] == 0, name
 

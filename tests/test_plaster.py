@@ -37,7 +37,7 @@ def test_world_of_a_batch_equals_a_single_world_run():
         dict(estimator="oracle"),
         dict(estimator="oracle", force_control=True),
         dict(estimator="truth", open_loop=True, initial_error_deg=0.0),
-    ],  # fmt: skip
+    ],
     ids=["truth", "oracle", "oracle-force", "open-loop"],
 )
 def test_the_loop_runs_two_seconds_in_every_mode(mode):

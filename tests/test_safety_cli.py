@@ -36,8 +36,13 @@ def test_reproduce_quick(tmp_path):
     from cfw_learn import viz
 
     ents = viz.read_recording(out / "safety.rrd")
-    for e in ("/world/obstacle", "/runs/x1.0/robot/capsules", "/runs/x1.0/sensed_voxels", "/runs/x1.0/reserved",
-              "/runs/x3.0/colliding"):  # fmt: skip
+    for e in (
+        "/world/obstacle",
+        "/runs/x1.0/robot/capsules",
+        "/runs/x1.0/sensed_voxels",
+        "/runs/x1.0/reserved",
+        "/runs/x3.0/colliding",
+    ):
         assert e in ents, (e, sorted(ents))
 
 

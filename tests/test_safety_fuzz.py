@@ -198,8 +198,9 @@ def test_fuzz_monitor_state_machine(rig):
 
     ops = ("depth", "depth", "points", "points", "check", "check", "check", "check", "tick", "tick") * 3 + ("reset",)
 
-    @settings(max_examples=2200, deadline=None, derandomize=True, database=None,
-              suppress_health_check=list(HealthCheck))  # fmt: skip
+    @settings(
+        max_examples=2200, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck)
+    )
     @given(st.binary(min_size=720, max_size=720))
     def run(raw):
         data = Tape(raw)
@@ -284,8 +285,14 @@ def test_fuzz_monitor_state_machine(rig):
     assert n >= N_CASES, f"only {n} cases"
     reasons = counter["reasons"]
     for r in sg.StopReason:
-        if r not in (sg.StopReason.OFF_TRAJECTORY, sg.StopReason.ROBOT_OUTSIDE_GRID, sg.StopReason.REVERSE_MOTION,
-                     sg.StopReason.LATE_CHECK, sg.StopReason.SEPARATION, sg.StopReason.INTERNAL_ERROR):  # fmt: skip
+        if r not in (
+            sg.StopReason.OFF_TRAJECTORY,
+            sg.StopReason.ROBOT_OUTSIDE_GRID,
+            sg.StopReason.REVERSE_MOTION,
+            sg.StopReason.LATE_CHECK,
+            sg.StopReason.SEPARATION,
+            sg.StopReason.INTERNAL_ERROR,
+        ):
             assert reasons.get(r.value, 0) > 50, (r, reasons)
     assert sg.StopReason.INTERNAL_ERROR.value not in reasons, reasons
     assert counter["accepted"] > 2000, counter
@@ -296,8 +303,10 @@ _NUM = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-(1
 
 
 @settings(max_examples=3000, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
-@given(st.sampled_from(["grid", "intr", "sep", "zones", "box", "pose", "sdist", "mcfg", "timing", "cbd"]),
-       st.lists(_NUM, min_size=1, max_size=8))  # fmt: skip
+@given(
+    st.sampled_from(["grid", "intr", "sep", "zones", "box", "pose", "sdist", "mcfg", "timing", "cbd"]),
+    st.lists(_NUM, min_size=1, max_size=8),
+)
 def test_fuzz_constructors_raise_only_value_or_type_errors(kind, xs):
     x = (xs * 8)[:8]
     try:

@@ -65,8 +65,15 @@ class Reference:
     def _split(self, z):
         o = 0
         out = {}
-        for name, k in (("c", 3), ("hist", self.L), ("e", 1), ("sv", self.nsv), ("env", self.nenv),
-                        ("filt", self.nfilt), ("y", 1)):  # fmt: skip
+        for name, k in (
+            ("c", 3),
+            ("hist", self.L),
+            ("e", 1),
+            ("sv", self.nsv),
+            ("env", self.nenv),
+            ("filt", self.nfilt),
+            ("y", 1),
+        ):
             out[name] = z[..., o : o + k]
             o += k
         return out
@@ -342,7 +349,7 @@ def test_ke_max_equals_the_reference_and_servo_lag_lowers_it():
         "ideal": ctl.SampledLoop(delay=1, force_substitution=True, integrator="rk4"),
         "thesis": ctl.SampledLoop(
             servo=ctl.ServoModel.from_spec(0.12), delay=1, force_substitution=True, integrator="rk4"
-        ),  # fmt: skip
+        ),
     }
     ke = {k: float(ctl.ke_max(base, loop, 1.0, env_zeta=0.1)) for k, loop in loops.items()}
     for name, loop in loops.items():

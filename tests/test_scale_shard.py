@@ -75,8 +75,11 @@ def test_scale_options_name_the_bad_value():
 
     assert scale_options({"scale": None}) is None
     assert scale_options({"scale": "auto", "scale_workers": 4}) == ScaleOptions("auto", 4, 0, 1)
-    for opts, msg in [({"scale": " "}, "--scale ' '"), ({"scale": "local", "scale_workers": -2}, "--scale-workers -2"),
-                      ({"scale": "local", "scale_shard": -1}, "--scale-shard -1")]:  # fmt: skip
+    for opts, msg in [
+        ({"scale": " "}, "--scale ' '"),
+        ({"scale": "local", "scale_workers": -2}, "--scale-workers -2"),
+        ({"scale": "local", "scale_shard": -1}, "--scale-shard -1"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             scale_options(opts)
 

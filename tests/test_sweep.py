@@ -25,7 +25,7 @@ SWEEP = {
         "map_points": 2,
         "episode_seconds": 0.3,
         "eval_seeds": 1,
-    },  # fmt: skip
+    },
     "space": {"cem_init_std": {"uniform": [0.1, 0.8]}, "env.sensor.noise_std": {"choice": [0.05, 0.2]}},
     "seeds": [0, 1],
     "metric": "per_stiffness.0.metrics.settling_time",
@@ -71,12 +71,17 @@ def test_sweep_runs_resumes_and_reports_the_best(tmp_path):
 
 @pytest.mark.parametrize(
     "change, msg",
-    [({"command": "sweep run"}, "command = 'sweep run'"), ({"space": {}}, "space = {}"),
-     ({"space": {"lr": {"uniform": [1.0, 0.5]}}}, r"space.lr.uniform = \[1.0, 0.5\]"),
-     ({"space": {"lr": {"normal": [0, 1]}}}, "space.lr = "), ({"mode": "best"}, "mode = 'best'"),
-     ({"args": ["--out", "x"]}, "args = "), ({"seeds": [1, 1]}, "seeds = "),
-     ({"fixed": {"cem_init_std": 0.3}}, "fixed = ")],
-)  # fmt: skip
+    [
+        ({"command": "sweep run"}, "command = 'sweep run'"),
+        ({"space": {}}, "space = {}"),
+        ({"space": {"lr": {"uniform": [1.0, 0.5]}}}, r"space.lr.uniform = \[1.0, 0.5\]"),
+        ({"space": {"lr": {"normal": [0, 1]}}}, "space.lr = "),
+        ({"mode": "best"}, "mode = 'best'"),
+        ({"args": ["--out", "x"]}, "args = "),
+        ({"seeds": [1, 1]}, "seeds = "),
+        ({"fixed": {"cem_init_std": 0.3}}, "fixed = "),
+    ],
+)
 def test_bad_sweep_names_the_field(change, msg):
     with pytest.raises(ValueError, match=msg):
         SweepConfig.from_dict({**SWEEP, **change}).validate()

@@ -98,8 +98,16 @@ class TrainPPOConfig(Config):
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field."""
         super().validate()
-        for k in ("num_envs", "total_timesteps", "n_steps", "batch_size", "n_epochs", "eval_seeds", "schedule_points",
-                  "schedule_seeds"):  # fmt: skip
+        for k in (
+            "num_envs",
+            "total_timesteps",
+            "n_steps",
+            "batch_size",
+            "n_epochs",
+            "eval_seeds",
+            "schedule_points",
+            "schedule_seeds",
+        ):
             v = getattr(self, k)
             check(isinstance(v, int) and v >= 1, k, v, "an integer >= 1")
         check(self.residual_scale > 0, "residual_scale", self.residual_scale, "> 0")

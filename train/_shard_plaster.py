@@ -108,8 +108,15 @@ def sharded_simulate(
     device, checkpoint and graph options are the pool's (its worker objects were built with them).
     """
 
-    def simulate(cell: Any, worlds: int, seed: int, device: Any = None, checkpoint: str = "pretrained",
-                 graph: bool = True, progress: Any = None) -> dict[str, Any]:  # fmt: skip
+    def simulate(
+        cell: Any,
+        worlds: int,
+        seed: int,
+        device: Any = None,
+        checkpoint: str = "pretrained",
+        graph: bool = True,
+        progress: Any = None,
+    ) -> dict[str, Any]:
         import envs
         from cfw_learn import resolve_device
 

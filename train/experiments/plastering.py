@@ -92,8 +92,15 @@ def _estimator(checkpoint: str, device: Any) -> Any:
     return kn.KnifeEstimator.from_checkpoint(checkpoint, device=device)
 
 
-def simulate(cell: Any, worlds: int, seed: int, device: Any, checkpoint: str = "pretrained", graph: bool = True,
-             progress: Any = None) -> dict[str, Any]:  # fmt: skip
+def simulate(
+    cell: Any,
+    worlds: int,
+    seed: int,
+    device: Any,
+    checkpoint: str = "pretrained",
+    graph: bool = True,
+    progress: Any = None,
+) -> dict[str, Any]:
     """One mode's run (the mode is in ``cell``): per-world metrics, summary, the 100 Hz log on the host."""
     import envs
 
@@ -249,8 +256,9 @@ def identify(cell: Any, device: Any, step_deg: float = 2.0, seconds: float = 2.5
             "rms": fit.rms, "thesis": THESIS_PLANT, "t": t.tolist(), "u": u.tolist(), "y": y.tolist()}  # fmt: skip
 
 
-def design(plant: dict[str, float], cell: Any, overshoot: float = 0.05, settling: float = 0.455,
-           band: float = 0.1) -> dict[str, Any]:  # fmt: skip
+def design(
+    plant: dict[str, float], cell: Any, overshoot: float = 0.05, settling: float = 0.455, band: float = 0.1
+) -> dict[str, Any]:
     """PI for an identified plant, the estimate's mean latency (outer ticks) included as loop delay.
 
     Pole placement on the continuous plant (:func:`controllers.design_inclination_pi`) gives the start; with a
@@ -291,8 +299,14 @@ def design(plant: dict[str, float], cell: Any, overshoot: float = 0.05, settling
                                              "discrete_settling_time": d0.discrete_settling_time}}  # fmt: skip
 
 
-def bench(device: Any, modes: tuple[str, ...], worlds: tuple[int, ...], seconds: float = 1.0,
-          checkpoint: str = "pretrained", graph: bool = True) -> list[dict[str, Any]]:  # fmt: skip
+def bench(
+    device: Any,
+    modes: tuple[str, ...],
+    worlds: tuple[int, ...],
+    seconds: float = 1.0,
+    checkpoint: str = "pretrained",
+    graph: bool = True,
+) -> list[dict[str, Any]]:
     """Simulated world-seconds per wall second of each (mode, worlds), after a warm-up pattern, in one process."""
     import time
 

@@ -192,8 +192,12 @@ def _plot_map(path, omegas, cycles, grid, b, thesis_w: float) -> str:
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(12, 4.8), dpi=110)
-    for k, (plant, title) in enumerate((("demo", "contact demo plant (rigid spring, no delay)"),
-                                        ("cell", "cell (sensor + plate, interpolated, 90 Hz)"))):  # fmt: skip
+    for k, (plant, title) in enumerate(
+        (
+            ("demo", "contact demo plant (rigid spring, no delay)"),
+            ("cell", "cell (sensor + plate, interpolated, 90 Hz)"),
+        )
+    ):
         ax = fig.add_subplot(1, 2, k + 1)
         z = np.log10(np.where(grid[plant] > 0, grid[plant], np.nan))
         im = ax.pcolormesh(omegas, cycles * 1e3, z, shading="auto")

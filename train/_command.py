@@ -216,27 +216,3 @@ def execute(cmd: Command, args: argparse.Namespace) -> int:
         for f in sorted(out.iterdir()):
             print(f"  {f.name}")
     return 0
-
-
-def upsert_results_md(path: str | Path, section: str, tag: str, text: str) -> Path:
-    """Replace (or append) the block ``<!-- tag begin -->…<!-- tag end -->`` inside ``section`` of a markdown file.
-
-    ``section`` is a ``## …`` heading line; it is appended when missing. The rest of the file is left as it is.
-    """
-    from cfw_learn import atomic_write_text
-
-    p = Path(path)
-    doc = p.read_text() if p.is_file() else "# Results\n"
-    begin, end = f"<!-- {tag} begin -->", f"<!-- {tag} end -->"
-    body = f"{begin}\n{text.rstrip()}\n{end}\n"
-    if section not in doc:
-        doc = doc.rstrip() + f"\n\n{section}\n\n"
-    if begin in doc and end in doc:
-        a, b = doc.index(begin), doc.index(end) + len(end) + 1
-        doc = doc[:a] + body + doc[b:]
-    else:
-        start = doc.index(section) + len(section)
-        nxt = doc.find("\n## ", start)
-        at = len(doc) if nxt < 0 else nxt + 1
-        doc = doc[:at].rstrip() + "\n\n" + body + ("\n" + doc[at:] if at < len(doc) else "")
-    return atomic_write_text(p, doc)

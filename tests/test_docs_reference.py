@@ -47,3 +47,19 @@ def test_no_default_path_points_into_docs() -> None:
     for sh in [*ROOT.glob("benchmarks/*.sh"), *ROOT.glob("tools/*.sh")]:
         code = [ln for ln in sh.read_text().splitlines() if not ln.lstrip().startswith("#")]
         assert not [ln for ln in code if re.search(r"(>|--out[ =]|cp .* |mv .* )\s*\S*docs/", ln)], sh.name
+
+
+def test_results_page_is_generated_from_the_committed_json(tmp_path: Path) -> None:
+    import runpy
+
+    page = runpy.run_path(str(ROOT / "tools" / "results_page.py"))["main"](["--out", str(tmp_path / "RESULTS.md")])
+    text = page.read_text()
+    assert "## Batched kinematics" in text and "MAE" not in text  # no knife accuracy: no checkpoint ships
+    assert text == (ROOT / "docs" / "RESULTS.md").read_text(), (
+        "rerun: python tools/results_page.py --out docs/RESULTS.md"
+    )
+
+
+def test_results_json_lives_outside_docs() -> None:
+    assert not list((ROOT / "docs").rglob("*.json"))
+    assert sorted(p.name for p in (ROOT / "benchmarks" / "results").glob("*.json"))

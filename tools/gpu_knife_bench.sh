@@ -6,7 +6,7 @@
 #   mkdir -p .dw && echo /.dw/ >> .git/info/exclude && pip download --no-deps --only-binary=:all: \
 #     --python-version 3.12 --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 \
 #     --platform manylinux_2_17_x86_64 -d .dw "opencv-python-headless==4.10.0.84" "mujoco==3.3.7"
-# On the device (carry .dw):   bash benchmarks/gpu_knife_bench.sh   (writes $OUT/knife_bench.json, .log, gpu.txt)
+# On the device (carry .dw):   bash tools/gpu_knife_bench.sh   (writes $OUT/knife_bench.json, .log, gpu.txt)
 # Optional: WHEELS=<folder> (default .dw), CKPT=<checkpoint> (default: random-init ModelConfig(), timing only).
 set -u
 OUT=${OUT:-runs/gpu_knife_bench}

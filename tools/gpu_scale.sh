@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Multi-GPU scale-out acceptance (docs/SCALE.md) on one host with >= 4 GPUs, every baseline rerun on the same machine:
-#   bash benchmarks/gpu_scale.sh tune  OUT   # tuning world-steps/s, 1 / 2 / 4 GPU actors (bars: >= 1.8x at 2, 3.5x at 4)
-#   bash benchmarks/gpu_scale.sh knife OUT   # knife DDP training images/s, 1 process vs torchrun x2 (bar: >= 1.7x at 2)
-#   bash benchmarks/gpu_scale.sh cli   OUT   # cfw tune impedance --scale local on every GPU: scale.json next to results
+#   bash tools/gpu_scale.sh tune  OUT   # tuning world-steps/s, 1 / 2 / 4 GPU actors (bars: >= 1.8x at 2, 3.5x at 4)
+#   bash tools/gpu_scale.sh knife OUT   # knife DDP training images/s, 1 process vs torchrun x2 (bar: >= 1.7x at 2)
+#   bash tools/gpu_scale.sh cli   OUT   # cfw tune impedance --scale local on every GPU: scale.json next to results
 set -eu
 what=${1:?tune|knife|cli}
 OUT=${2:-runs/gpu_scale}

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# One GPU-machine session for every benchmark that needs a GPU. Install first (benchmarks/gpu_wheels.sh here, then
+# One GPU-machine session for every benchmark that needs a GPU. Install first (tools/gpu_wheels.sh here, then
 # calls 1 … N-1 carrying .device/pK: `mkdir -p /tmp/w && cp .device/pK/* /tmp/w/`; call N carrying .device/pN:
-#   bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh fd safety knife
-# and later calls on the warm machine: export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash benchmarks/gpu_session.sh envs tests
+#   bash tools/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash tools/gpu_session.sh fd safety knife
+# and later calls on the warm machine: export PYTHONPATH=/tmp/site:$PWD && OUT=$OUT bash tools/gpu_session.sh envs tests
 # Steps (default all): tests kin fd safety knife envs; also fdpub and ctrl (issue 37). Each step is time-limited and never stops the others, and
 # writes straight under $OUT, so a call stopped at its limit still brings back the steps that finished.
 set -u

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# On the GPU machine, in the call that carries the last part of benchmarks/gpu_wheels.sh: join the pieces that
+# On the GPU machine, in the call that carries the last part of tools/gpu_wheels.sh: join the pieces that
 # earlier calls left in /tmp/w with this call's and unpack the tree of every wheel into /tmp/site.
-#   bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && <command>
+#   bash tools/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && <command>
 set -euo pipefail
 last=$(ls -d .device/p[0-9]* | sort -V | tail -1)
 mkdir -p /tmp/w /tmp/site && cp "$last"/* /tmp/w/

@@ -2,14 +2,14 @@
 # Pack the packages the GPU machine lacks (../shared/GPU.md) into as few device calls as they fit (three), at the
 # versions this checkout's .venv runs, so the device imports the same Warp / MuJoCo Warp / OpenCV as the CPU tests.
 #
-#   bash benchmarks/gpu_wheels.sh          # here, once: writes .device/p1 … .device/pN (git-ignored)
+#   bash tools/gpu_wheels.sh          # here, once: writes .device/p1 … .device/pN (git-ignored)
 #
 # Every wheel is unpacked into one tree (none has a .data folder, so the tree is what pip would install), which is
 # packed as one xz tar (Warp 150 MB and OpenCV 64 MB of deflate wheels: about 165 MB in all) and split at 60 MB, one
 # piece per call (a call carries at most 64 MiB including the checkout, ~2.3 MB). On the device, in order, each call
 # within 30 s of the previous one:
 #   calls 1 … N-1 (carry .device/pK):  mkdir -p /tmp/w && cp .device/pK/* /tmp/w/
-#   call N (carry .device/pN):         bash benchmarks/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && <command>
+#   call N (carry .device/pN):         bash tools/gpu_install.sh && export PYTHONPATH=/tmp/site:$PWD && <command>
 # Later calls on the same warm machine start with `export PYTHONPATH=/tmp/site:$PWD &&` (it goes back after 30 s idle).
 set -euo pipefail
 dest=.device

@@ -25,7 +25,26 @@ C = TypeVar("C", bound="Config")
 
 @dataclasses.dataclass
 class Config:
-    """Base class for typed configs; subclasses add fields and extend :meth:`validate`."""
+    """Base class for typed configs; subclasses add fields and extend :meth:`validate`.
+
+    Example:
+        >>> import dataclasses
+        >>> @dataclasses.dataclass
+        ... class Gains(Config):
+        ...     kp: float = 1.0
+        ...     axes: tuple[int, ...] = (0, 1)
+        >>> g = Gains().override(["kp=2.5", "axes=[2]"])
+        >>> g
+        Gains(kp=2.5, axes=(2,))
+        >>> g.to_dict()
+        {'kp': 2.5, 'axes': [2]}
+        >>> Gains.from_dict({"kp": 3}) == Gains(kp=3.0)
+        True
+        >>> Gains.from_dict({"kd": 1.0})
+        Traceback (most recent call last):
+        ...
+        ValueError: Gains: unknown key(s) ['kd']; known: ['axes', 'kp']
+    """
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the bad field and value; the base checks nested configs."""
@@ -138,13 +157,29 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
 
 
 def check(ok: bool, field: str, value: Any, expected: str) -> None:
-    """Raise ``ValueError(f"{field} = {value!r}: expected {expected}")`` unless ``ok``."""
+    """Raise ``ValueError(f"{field} = {value!r}: expected {expected}")`` unless ``ok``.
+
+    Example:
+        >>> check(0 < 3 <= 4, "n_cameras", 3, "1-4")
+        >>> check(0 < 5 <= 4, "n_cameras", 5, "1-4")
+        Traceback (most recent call last):
+        ...
+        ValueError: n_cameras = 5: expected 1-4
+    """
     if not ok:
         raise ValueError(f"{field} = {value!r}: expected {expected}")
 
 
 def check_positive(field: str, value: float) -> None:
-    """``value`` must be a finite number > 0."""
+    """``value`` must be a finite number > 0.
+
+    Example:
+        >>> check_positive("dt", 0.004)
+        >>> check_positive("dt", float("nan"))
+        Traceback (most recent call last):
+        ...
+        ValueError: dt = nan: expected a finite number > 0
+    """
     check(
         isinstance(value, int | float) and math.isfinite(value) and value > 0,
         field,

@@ -117,7 +117,16 @@ def _check_last(t: torch.Tensor, shape: tuple[int, ...], name: str) -> None:
 
 @_numpy_io
 def make_transform(R, p) -> torch.Tensor:
-    """Homogeneous transform ``(..., 4, 4)`` from rotation ``(..., 3, 3)`` and translation ``(..., 3)``."""
+    """Homogeneous transform ``(..., 4, 4)`` from rotation ``(..., 3, 3)`` and translation ``(..., 3)``.
+
+    Example:
+        >>> import numpy as np
+        >>> T = make_transform(np.eye(3), [0.1, 0.2, 0.3])
+        >>> T.shape, T[:3, 3].tolist(), T[3].tolist()
+        ((4, 4), [0.1, 0.2, 0.3], [0.0, 0.0, 0.0, 1.0])
+        >>> make_transform(np.eye(3)[None].repeat(5, 0), np.zeros(3)).shape  # the batch broadcasts
+        (5, 4, 4)
+    """
     R, p = as_tensor(R, "R"), as_tensor(p, "p")
     _check_last(R, (3, 3), "R")
     _check_last(p, (3,), "p")
@@ -132,7 +141,14 @@ def make_transform(R, p) -> torch.Tensor:
 
 @_numpy_io
 def invert_transform(T) -> torch.Tensor:
-    """Inverse of a rigid transform ``(..., 4, 4)`` using ``R^T`` (no general matrix inverse)."""
+    """Inverse of a rigid transform ``(..., 4, 4)`` using ``R^T`` (no general matrix inverse).
+
+    Example:
+        >>> import numpy as np
+        >>> T = make_transform(rpy_to_matrix([0.1, -0.4, 2.0]), [0.5, 0.0, -0.2])
+        >>> bool(np.allclose(invert_transform(T) @ T, np.eye(4)))
+        True
+    """
     T = as_tensor(T, "T")
     _check_last(T, (4, 4), "T")
     Rt = T[..., :3, :3].transpose(-1, -2)
@@ -145,7 +161,16 @@ def invert_transform(T) -> torch.Tensor:
 
 @_numpy_io
 def rpy_to_matrix(rpy) -> torch.Tensor:
-    """Rotation ``(..., 3, 3)`` from URDF roll-pitch-yaw ``(..., 3)``: ``Rz(y) Ry(p) Rx(r)``."""
+    """Rotation ``(..., 3, 3)`` from URDF roll-pitch-yaw ``(..., 3)``: ``Rz(y) Ry(p) Rx(r)``.
+
+    Example:
+        >>> import numpy as np
+        >>> R = rpy_to_matrix([0.0, 0.0, np.pi / 2])  # yaw 90°: x turns into y
+        >>> np.round(R @ [1.0, 0.0, 0.0], 12).tolist()
+        [0.0, 1.0, 0.0]
+        >>> np.round(matrix_to_rpy(rpy_to_matrix([0.3, -0.2, 1.1])), 12).tolist()
+        [0.3, -0.2, 1.1]
+    """
     rpy = as_tensor(rpy, "rpy")
     _check_last(rpy, (3,), "rpy")
     cr, cp, cy = torch.cos(rpy).unbind(-1)

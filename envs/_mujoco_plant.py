@@ -102,7 +102,7 @@ def _xml(cfg: ContactEnvConfig, model: RobotModel, tcp: np.ndarray, solref: tupl
             + "".join(
                 f'      <joint name="tip_{c}" type="slide" axis="{ax}" {a}/>\n'
                 for c, ax in (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1"))
-            )  # fmt: skip
+            )
             + f'      <geom name="contact_tip_geom" type="sphere" size="{TIP_RADIUS}" mass="0.1" rgba="0 0 0 0" '
             f'contype="1" conaffinity="1" condim="1" group="3" {sol}/>\n'
             "    </body>"

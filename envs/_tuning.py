@@ -535,7 +535,7 @@ def tune_impedance(
             "ss_error_N": tc.spec_ss_error,
             "impact_dip": tc.spec_dip,
             "gain_margin_db": tc.min_gain_margin_db,
-        },  # fmt: skip
+        },
         "servo": env_cfg.servo.model().label,
         "cycle_s": env_cfg.cycle,
         "target_force_N": tc.target_force,

@@ -90,9 +90,20 @@ class AdaptConfig(Config):
         check(len(self.algos) >= 1 and all(a in ALGOS for a in self.algos), "algos", self.algos, f"a subset of {ALGOS}")
         check(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds), "seeds", self.seeds,
               "distinct training seeds")  # fmt: skip
-        for k in ("ppo_timesteps", "sac_timesteps", "num_envs", "sac_envs", "n_steps", "batch_size", "n_epochs",
-                  "sac_batch_size", "sac_gradient_steps", "sac_learning_starts", "train_episodes",
-                  "heldout_episodes"):  # fmt: skip
+        for k in (
+            "ppo_timesteps",
+            "sac_timesteps",
+            "num_envs",
+            "sac_envs",
+            "n_steps",
+            "batch_size",
+            "n_epochs",
+            "sac_batch_size",
+            "sac_gradient_steps",
+            "sac_learning_starts",
+            "train_episodes",
+            "heldout_episodes",
+        ):
             v = getattr(self, k)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, k, v, "an integer >= 1")
         check(isinstance(self.schedule_knots, int) and self.schedule_knots >= 2, "schedule_knots", self.schedule_knots,

@@ -225,7 +225,7 @@ def train_adapt(cfg: AdaptConfig, ctx: RunContext) -> dict:
     return {k: res[k] for k in ("known", "baselines", "verdict", "all_beat_both")} | {
         "learned_mean_return": {
             a: float(np.mean([x["heldout"]["mean_return"] for x in runs])) for a, runs in learned.items()
-        },  # fmt: skip
+        },
         "policy_base_mean_return": res["policy_base"]["mean_return"],
         "files": sorted([*files, "results.json", "results.md"]),
     }

@@ -181,7 +181,7 @@ def run_sweep(cfg: SweepConfig, out: Path, device: Any, address: str = "local", 
                     mode=cfg.mode,
                     num_samples=cfg.samples,
                     max_concurrent_trials=conc,
-                ),  # fmt: skip
+                ),
                 run_config=tune.RunConfig(name="tune", storage_path=str(out), verbose=1 if progress else 0),
             )
         t0 = time.perf_counter()

@@ -138,7 +138,7 @@ def run(cfg: CONFIG, ctx) -> Result:
             "timestep_s": cfg.timestep,
             "seeds": E,
             "contact": "matched to the sensor (mujoco.servo='model')",
-        },  # fmt: skip
+        },
         rows=rows,
         artifacts=[png.name],
         notes="Same parameter sets, noise seeds and step episodes on both plants; worst case over the seeds.",

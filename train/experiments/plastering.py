@@ -92,8 +92,15 @@ def _estimator(checkpoint: str, device: Any) -> Any:
     return kn.KnifeEstimator.from_checkpoint(checkpoint, device=device)
 
 
-def simulate(cell: Any, worlds: int, seed: int, device: Any, checkpoint: str = "pretrained", graph: bool = True,
-             progress: Any = None) -> dict[str, Any]:  # fmt: skip
+def simulate(
+    cell: Any,
+    worlds: int,
+    seed: int,
+    device: Any,
+    checkpoint: str = "pretrained",
+    graph: bool = True,
+    progress: Any = None,
+) -> dict[str, Any]:
     """One mode's run (the mode is in ``cell``): per-world metrics, summary, the 100 Hz log on the host."""
     import envs
 

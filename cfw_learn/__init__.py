@@ -10,7 +10,7 @@ from importlib.metadata import version as _version
 
 from ._config import Config, check, check_positive
 from ._device import ENV_VAR, Device, cuda_device_count, resolve_device, warp_module
-from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from ._io import atomic_write_bytes, atomic_write_json, atomic_write_text, save_figure
 from ._kinematics import Kinematics
 from ._model import FRAMES, LINKS, TOOLS, Capsule, FTSensor, Inertial, Joint, RobotModel, Tool, load_kr10
 from ._spatial import (
@@ -56,6 +56,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "save_figure",
     "axis_angle_to_matrix",
     "cuda_device_count",
     "eigh",

@@ -53,3 +53,25 @@ def _jsonable(x: Any) -> Any:
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Atomically write ``obj`` as indented JSON (numpy/torch values converted, NaN → null)."""
     return atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: float = 110, tight: bool = True) -> Path:
+    """Render a matplotlib figure to PNG in memory and write it atomically to ``path``; the figure is closed.
+
+    Args:
+        fig: A ``matplotlib.figure.Figure`` (pyplot or not).
+        path: Output ``.png`` file (its folder is created).
+        dpi: Resolution.
+        tight: Crop to the drawn area (``bbox_inches="tight"``).
+    """
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
+    try:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)  # a pyplot figure; a bare Figure is not registered and closing it is a no-op
+    except ImportError:  # pragma: no cover - matplotlib made the figure, so pyplot imports
+        pass
+    return atomic_write_bytes(path, buf.getvalue())

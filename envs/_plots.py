@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cfw_learn import save_figure
+
 __all__ = [
     "plot_adaptation_episode",
     "plot_history",
@@ -60,9 +62,7 @@ def plot_stability_map(smap: dict, path: str | Path) -> Path:
     ]
     ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.9)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_responses(tune: dict, path: str | Path) -> Path:
@@ -86,9 +86,7 @@ def plot_responses(tune: dict, path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_history(tune: dict, path: str | Path) -> Path:
@@ -104,9 +102,7 @@ def plot_history(tune: dict, path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
@@ -125,9 +121,7 @@ def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
@@ -146,9 +140,7 @@ def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
     ax.set_title("PPO training", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray, cycle: float, path) -> Path:
@@ -166,9 +158,7 @@ def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_learning_curves(curves: list[tuple[str, Path]], baselines: dict[str, float], path) -> Path:
@@ -194,9 +184,7 @@ def plot_learning_curves(curves: list[tuple[str, Path]], baselines: dict[str, fl
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)
 
 
 def plot_adaptation_episode(fixed: dict, schedule: dict, learned: dict, cycle: float, path, episode: int = 0) -> Path:
@@ -216,6 +204,4 @@ def plot_adaptation_episode(fixed: dict, schedule: dict, learned: dict, cycle: f
     ax2.set_ylabel("K_e [N/m]")
     ax2.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path, tight=False)

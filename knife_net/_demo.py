@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfw_learn import Device, atomic_write_json, resolve_device
+from cfw_learn import Device, atomic_write_json, resolve_device, save_figure
 
 from ._model import LABEL_KEYS
 from ._runtime import KnifeEstimator
@@ -80,7 +80,7 @@ def _tiny_estimator(dev: Device, out: Path) -> KnifeEstimator:
 
 
 def _frames_png(frames: np.ndarray, truth: np.ndarray, pred: np.ndarray, path: Path) -> Path:
-    from ._train import _plt, _save_fig
+    from ._train import _plt
 
     plt = _plt()
     fig, axes = plt.subplots(2, 4, figsize=(12, 4.6))
@@ -89,4 +89,4 @@ def _frames_png(frames: np.ndarray, truth: np.ndarray, pred: np.ndarray, path: P
         ax.set_axis_off()
         ax.set_title(f"true {t[0]:.1f} {t[1]:.1f} {t[2]:.1f}\nest  {p[0]:.1f} {p[1]:.1f} {p[2]:.1f}", fontsize=8)
     fig.suptitle("Δx mm, Δz mm, Δφ° — simulator truth vs the shipped estimator")
-    return _save_fig(fig, path)
+    return save_figure(fig, path)

@@ -17,7 +17,6 @@ inference than NCHW, measured on MobileNetV2 at 128 px); on CUDA the step runs i
 from __future__ import annotations
 
 import dataclasses
-import io
 import logging
 import math
 import os
@@ -31,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cfw_learn import Config, atomic_write_bytes, atomic_write_json, check, check_positive, resolve_device
+from cfw_learn import Config, atomic_write_json, check, check_positive, resolve_device, save_figure
 
 from . import _ddp
 from ._dataset import KnifeDataset, dataset_hash
@@ -332,15 +331,6 @@ def evaluate(
 # ----------------------------------------------------------------------------------------------- plots
 
 
-def _save_fig(fig, path: str | os.PathLike) -> Path:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
 def _plt():
     import matplotlib
 
@@ -368,7 +358,7 @@ def plot_pred_vs_true(pred: np.ndarray, true: np.ndarray, path: str | os.PathLik
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    return _save_fig(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_mae_vs_samples(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Path:
@@ -392,7 +382,7 @@ def plot_mae_vs_samples(rows: Sequence[Mapping[str, Any]], path: str | os.PathLi
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3, which="both")
         ax.legend()
-    return _save_fig(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_loss_curve(history: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Path:
@@ -409,7 +399,7 @@ def plot_loss_curve(history: Sequence[Mapping[str, Any]], path: str | os.PathLik
     ax.set_ylabel("MSE (normalized labels)")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
-    return _save_fig(fig, path)
+    return save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------------------------- training

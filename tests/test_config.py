@@ -83,3 +83,17 @@ def test_atomic_json_handles_numpy_and_nan(tmp_path):
     p = atomic_write_json(tmp_path / "m.json", {"a": np.float32(1.5), "b": np.arange(3), "c": float("nan")})
     assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None}
     assert list(tmp_path.iterdir()) == [p]  # no temp files left behind
+
+
+def test_save_figure_writes_a_png_of_the_figure_atomically(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    from matplotlib.figure import Figure
+
+    from cfw_learn import save_figure
+
+    fig = Figure(figsize=(2.0, 1.0), dpi=50)
+    fig.add_subplot().plot([0, 1], [0, 1])
+    path = save_figure(fig, tmp_path / "sub" / "f.png", dpi=100, tight=False)
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[:2] == (100, 200), "2 x 1 inches at 100 dpi"
+    assert [p.name for p in path.parent.iterdir()] == ["f.png"], "no temporary file left behind"

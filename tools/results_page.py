@@ -45,7 +45,7 @@ def _table(head: list[str], rows: list[list[Any]]) -> str:
 
 def _source(d: dict[str, Any]) -> str:
     s = d["source"]
-    return f"`{s['command']}` on {s['machine']}, {s['date']}."
+    return f"`{s['command']}` on {s['machine']}."  # the date stays in the JSON: the page holds results, not history
 
 
 def experiments(d: dict[str, Any]) -> str:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cfw_learn import Config, atomic_write_json, check
+from cfw_learn import Config, atomic_write_json, check, save_figure
 
 from . import Result, Row
 
@@ -174,7 +174,7 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
 
 
 def _plot(out: dict, cell: Any, path: Path) -> Path:
-    from knife_net._train import _plt, _save_fig
+    from knife_net._train import _plt
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4))
@@ -188,11 +188,11 @@ def _plot(out: dict, cell: Any, path: Path) -> Path:
     ax.fill_between([0, t[-1]], cell.inclination_deg - 1, cell.inclination_deg + 1, color="grey", alpha=0.15)
     ax.set(xlabel="time (s)", ylabel="true tip inclination (°)", title="knife inclination, open vs closed loop")
     ax.legend(fontsize=8)
-    return _save_fig(fig, path)
+    return save_figure(fig, path)
 
 
 def _plot_tip(out: dict, path: Path) -> Path:
-    from knife_net._train import _plt, _save_fig
+    from knife_net._train import _plt
 
     plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
@@ -203,7 +203,7 @@ def _plot_tip(out: dict, path: Path) -> Path:
     axes[0].set(ylabel="tip height over the surface plane (mm)")
     axes[1].set(xlabel="time (s)", ylabel="normal force (N)")
     axes[0].legend(fontsize=8)
-    return _save_fig(fig, path)
+    return save_figure(fig, path)
 
 
 def _rerun(out: dict, path: Path) -> None:

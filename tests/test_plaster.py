@@ -123,3 +123,17 @@ def test_plaster_rerun_recording_holds_the_logged_series(tmp_path):
     for ent, key in (("truth/inclination/true", "incl"), ("truth/force", "normal_n")):
         got = viz.read_component(path, ent, "Scalars:scalars", timeline="t")
         np.testing.assert_allclose(np.concatenate(got), lg[key][:, 0], rtol=0, atol=1e-12)
+
+
+def test_cnn_mode_is_left_out_with_a_note_while_no_checkpoint_ships():
+    from train.experiments.plastering import runnable_modes
+
+    try:
+        kn.pretrained_checkpoint()
+        pytest.skip("this checkout ships a checkpoint")
+    except FileNotFoundError:
+        pass
+    modes, note = runnable_modes(("cnn", "oracle", "open_loop"), "pretrained")
+    assert modes == ["oracle", "open_loop"] and "cnn" in note and "checkpoint=PATH" in note
+    assert runnable_modes(("cnn",), "pretrained") == (["cnn"], ""), "alone, cnn stays (its error names the command)"
+    assert runnable_modes(("cnn", "oracle"), "my.pt") == (["cnn", "oracle"], ""), "an explicit checkpoint is kept"

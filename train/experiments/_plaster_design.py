@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .plastering import THESIS_PLANT, _estimator, _mode_cell
+from .plastering import THESIS_PLANT, _estimator, _mode_cell, runnable_modes
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ def bench(
 
     rows = []
     cell = envs.PlasterConfig()
-    for mode in modes:
+    for mode in runnable_modes(modes, checkpoint)[0]:
         est = _estimator(checkpoint, device) if mode == "cnn" else None
         for B in worlds:
             b = envs.PlasterBatch(_mode_cell(cell, mode), B, device, estimator=est)

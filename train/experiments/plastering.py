@@ -92,6 +92,25 @@ def _estimator(checkpoint: str, device: Any) -> Any:
     return kn.KnifeEstimator.from_checkpoint(checkpoint, device=device)
 
 
+def runnable_modes(modes: tuple[str, ...], checkpoint: str) -> tuple[list[str], str]:
+    """The modes to run and a note.
+
+    ``cnn`` with ``checkpoint="pretrained"`` is left out while no checkpoint ships, unless it is the only mode (then
+    its ``FileNotFoundError`` names the training command).
+    """
+    import knife_net as kn
+
+    modes_ = list(modes)
+    if "cnn" not in modes_ or checkpoint != "pretrained" or len(modes_) == 1:
+        return modes_, ""
+    try:
+        kn.pretrained_checkpoint()
+    except FileNotFoundError as e:
+        log.warning("plaster: mode cnn not run (%s); pass --set checkpoint=PATH to run it", e)
+        return [m for m in modes_ if m != "cnn"], f"Mode `cnn` not run: {e}; `--set checkpoint=PATH` runs it."
+    return modes_, ""
+
+
 def simulate(
     cell: Any,
     worlds: int,
@@ -123,10 +142,11 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
         cell = dataclasses.replace(cell, duration_s=2.0, step_time_s=(1.2, 1.2))
         worlds = min(worlds, 2)
     out: dict[str, Any] = {}
+    modes, notes = runnable_modes(cfg.modes, cfg.checkpoint)
     from .._shard_plaster import plaster_simulate  # --scale: the worlds in shards on Ray actors (same numbers)
 
     with plaster_simulate(ctx, cfg.checkpoint, cfg.graph, simulate) as sim:
-        for mode in cfg.modes:
+        for mode in modes:
             bar = lambda it, m=mode: tqdm(it, desc=f"plaster {m}", disable=ctx.json)  # noqa: E731
             out[mode] = sim(_mode_cell(cell, mode), worlds, cfg.seed, ctx.device, cfg.checkpoint, cfg.graph, bar)
     metrics: dict[str, Any] = {m: out[m]["summary"] for m in out}
@@ -169,8 +189,8 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
                                                    for m in out})  # fmt: skip
     if ctx.rerun is not None:
         _rerun(out, ctx.rerun)
-    metrics["worlds"], metrics["modes"] = worlds, list(cfg.modes)
-    return Result(metrics, rows, [a.name for a in arts] + ["logs.npz", "per_world.json"])
+    metrics["worlds"], metrics["modes"] = worlds, modes
+    return Result(metrics, rows, [a.name for a in arts] + ["logs.npz", "per_world.json"], notes)
 
 
 def _plot(out: dict, cell: Any, path: Path) -> Path:

@@ -190,3 +190,19 @@ def test_registration_errors():
         timeout=60,
     )
     assert r.returncode == 2 and "invalid choice: 'nothing'" in r.stderr
+
+
+@pytest.mark.slow
+def test_reproduce_all_quick_runs_every_experiment_and_writes_one_report(tmp_path):
+    """``cfw reproduce all --quick``: every registered experiment runs, none fails a bar, one report holds them all."""
+    from train.cli import main
+    from train.experiments import EXPERIMENTS
+
+    out = tmp_path / "all"
+    assert main(["reproduce", "all", "--quick", "--device", "cpu", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["experiments"]) == set(EXPERIMENTS)
+    failed = {k: v for k, v in m["experiments"].items() if v["verdict"] == "fail"}
+    assert not failed, f"quick profiles failing a bar: {failed}"
+    report = (out / "report.md").read_text()
+    assert all(f"## {name} — " in report for name in EXPERIMENTS)

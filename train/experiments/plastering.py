@@ -164,13 +164,14 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
             Row(f"back inside ±1° after the step ({closed})", s["recovery_s"]["mean"], None, "s",
                 f"≤ {BARS['recovery_s']}", s["recovery_s"]["p95"] <= BARS["recovery_s"]),
         ]  # fmt: skip
-        if "open_loop" in out:
+        if "open_loop" in out:  # not judged with --quick: its step comes before the start transient has settled
+            judged, note = not cfg.quick, "" if not cfg.quick else " (not judged with --quick)"
             po, pc = out["open_loop"]["summary"]["peak_err_deg"]["mean"], s["peak_err_deg"]["mean"]
-            rows.append(
-                Row(f"peak error at the step, {closed} / open loop", pc / po, None, "", "≤ 0.5", pc <= 0.5 * po)
-            )
+            rows.append(Row(f"peak error at the step, {closed} / open loop", pc / po, None, "", "≤ 0.5" + note,
+                            pc <= 0.5 * po if judged else None))  # fmt: skip
             held = out["open_loop"]["summary"]["rms_err_deg"]["mean"]
-            rows.append(Row("open-loop RMS error after the step (fails to hold)", held, None, "°", "> 1", held > 1.0))
+            rows.append(Row("open-loop RMS error after the step (fails to hold)", held, None, "°", "> 1" + note,
+                            held > 1.0 if judged else None))  # fmt: skip
         ok_frac = 1.0 - float(
             np.mean(out[closed]["per_world"]["unstable"] + (out[closed]["per_world"]["contact_losses"] > 0) > 0)
         )

@@ -180,8 +180,9 @@ def run(cfg: Table52Reproduction, ctx) -> Result:
     rows = [
         Row("mean stop distance, cell noise (mean T_R/T_B)", nm["mean_cm"], THESIS_MEAN_CM, "cm",
             "within 1 cm of the thesis", abs(nm["mean_cm"] - THESIS_MEAN_CM) <= 1.0),
-        Row("σ of the stop distance, cell noise (all runs)", nm["std_cm"], THESIS_STD_CM, "cm", "in [1.0, 2.0]",
-            1.0 <= nm["std_cm"] <= 2.0),
+        Row("σ of the stop distance, cell noise (all runs)", nm["std_cm"], THESIS_STD_CM, "cm",
+            "in [1.0, 2.0]" + (" (not judged on the --quick sample)" if cfg.quick else ""),
+            None if cfg.quick else 1.0 <= nm["std_cm"] <= 2.0),
         Row("σ of one 9-speed table, median over repetitions", float(np.median(rep_std)), THESIS_STD_CM, "cm"),
         Row("min stop distance, cell noise (mean T_R/T_B)", nm["min_cm"], THESIS_MIN_CM, "cm"),
         Row(f"min stop distance, worst-case margin (T_R = {1e3 * wm['T_R_s']:.0f} ms, T_B = {wm['T_B_s']:.3f} s)",

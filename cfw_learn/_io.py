@@ -68,10 +68,7 @@ def save_figure(fig: Any, path: str | os.PathLike, dpi: float = 110, tight: bool
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
-    try:
-        import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt
 
-        plt.close(fig)  # a pyplot figure; a bare Figure is not registered and closing it is a no-op
-    except ImportError:  # pragma: no cover - matplotlib made the figure, so pyplot imports
-        pass
+    plt.close(fig)  # a pyplot figure is released; a bare Figure is not registered and this is a no-op
     return atomic_write_bytes(path, buf.getvalue())

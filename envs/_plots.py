@@ -26,6 +26,19 @@ def _figure(w: float, h: float):
     return Figure(figsize=(w, h), dpi=110)
 
 
+def _finish(fig, ax, path, xlabel: str, ylabel: str, title: str | None = None, legend: bool = True) -> Path:
+    """Label, grid and legend ``ax`` the one way these plots do, then write ``fig`` to ``path`` (atomic PNG)."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title is not None:
+        ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save_figure(fig, path, tight=False)
+
+
 def plot_stability_map(smap: dict, path: str | Path) -> Path:
     """Simulated classes as coloured cells, with the loop model's root-locus boundary and 10 % contour."""
     from matplotlib.colors import ListedColormap
@@ -80,13 +93,14 @@ def plot_responses(tune: dict, path: str | Path) -> Path:
     ax.axhspan(F * 0.98, F * 1.02, color="0.85", zorder=0)
     ax.axhline(F * 1.1, color="r", lw=0.6, ls=":")
     ax.axvline(tune["spec"]["settling_time_s"], color="r", lw=0.6, ls=":")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("contact force [N]")
-    ax.set_title("Tuned impedance: 0→F step (grey: ±2 % band; red: 10 % overshoot, 0.3 s)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(
+        fig,
+        ax,
+        path,
+        "t [s]",
+        "contact force [N]",
+        title="Tuned impedance: 0→F step (grey: ±2 % band; red: 10 % overshoot, 0.3 s)",
+    )
 
 
 def plot_history(tune: dict, path: str | Path) -> Path:
@@ -97,12 +111,7 @@ def plot_history(tune: dict, path: str | Path) -> Path:
     for j, row in enumerate(tune["per_stiffness"]):
         ax.plot(np.arange(len(h)), h[:, j], "o-", ms=3, label=f"{row['env_stiffness']:.0e} N/m")
     ax.set_yscale("log")
-    ax.set_xlabel("iteration (0 = grid)")
-    ax.set_ylabel("best cost")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(fig, ax, path, "iteration (0 = grid)", "best cost")
 
 
 def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
@@ -115,13 +124,14 @@ def plot_policy_vs_fixed(ev: dict, cycle: float, path: str | Path) -> Path:
             y = np.asarray(ev[key][i])
             ax.plot((np.arange(len(y)) + 1) * cycle, y, ls, color=c, lw=1.1,
                     label=f"{row['env_stiffness']:.0e} N/m" if ls == "-" else None)  # fmt: skip
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("contact force [N]")
-    ax.set_title("Held-out stiffnesses: PPO variable impedance (solid) vs best fixed (dashed)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(
+        fig,
+        ax,
+        path,
+        "t [s]",
+        "contact force [N]",
+        title="Held-out stiffnesses: PPO variable impedance (solid) vs best fixed (dashed)",
+    )
 
 
 def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
@@ -135,12 +145,15 @@ def plot_learning_curve(progress_csv: str | Path, path: str | Path) -> Path:
     fig = _figure(6.4, 4.0)
     ax = fig.add_subplot()
     ax.plot(x, y, "-", lw=1.2)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean episode return (last 100 episodes)")
-    ax.set_title("PPO training", fontsize=9)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(
+        fig,
+        ax,
+        path,
+        "environment steps",
+        "mean episode return (last 100 episodes)",
+        title="PPO training",
+        legend=False,
+    )
 
 
 def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray, cycle: float, path) -> Path:
@@ -152,13 +165,9 @@ def plot_plant_agreement(K: np.ndarray, analytic: np.ndarray, mujoco: np.ndarray
         ax.plot(t, analytic[i], "-", color=f"C{i % 10}", lw=1.1, label=f"{k:.0e} N/m" + (" (b/2)" if i >= len(K) // 2
                                                                                             else ""))  # fmt: skip
         ax.plot(t, mujoco[i], "--", color=f"C{i % 10}", lw=1.1)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("contact force [N]")
-    ax.set_title("Same gains, analytic plant (solid) vs MuJoCo plant (dashed)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(
+        fig, ax, path, "t [s]", "contact force [N]", title="Same gains, analytic plant (solid) vs MuJoCo plant (dashed)"
+    )
 
 
 def plot_learning_curves(curves: list[tuple[str, Path]], baselines: dict[str, float], path) -> Path:
@@ -178,13 +187,14 @@ def plot_learning_curves(curves: list[tuple[str, Path]], baselines: dict[str, fl
         ax.plot(x, y, "-", color=f"C{i % 10}", lw=1.1, label=label)
     for j, (name, v) in enumerate(baselines.items()):
         ax.axhline(v, color="k", ls=("--", ":")[j % 2], lw=1.0, label=f"{name} (held-out mean)")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean episode return (training episodes)")
-    ax.set_title("Changing-material task: learning curves", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return save_figure(fig, path, tight=False)
+    return _finish(
+        fig,
+        ax,
+        path,
+        "environment steps",
+        "mean episode return (training episodes)",
+        title="Changing-material task: learning curves",
+    )
 
 
 def plot_adaptation_episode(fixed: dict, schedule: dict, learned: dict, cycle: float, path, episode: int = 0) -> Path:

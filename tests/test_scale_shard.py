@@ -26,8 +26,7 @@ def worlds():
     """80 candidate worlds: 40 draws unstable early at 1e7 N/m, then 40 draws (stable and not) at 1e3 N/m."""
     tc = TuneConfig(quick=True).resolved()
     env = dataclasses.replace(tc.env, target_force=(20.0, 20.0), episode_seconds=0.4, profile="step")
-    b = env.bounds
-    lo, hi = (np.array([getattr(b, k)[i] for k in envs.PARAM_NAMES]) for i in (0, 1))
+    lo, hi = _bounds(env)
     # near the soft, light, high-gain corner: unstable within the first check at 1e7 N/m
     corner = lo + (hi - lo) * np.array([0.0, 0.0, 0.0, 1.0, 0.0])
     fast = np.clip(corner + (hi - lo) * np.random.default_rng(0).uniform(-0.05, 0.05, (40, 5)), lo, hi)
@@ -38,10 +37,15 @@ def worlds():
     return env, lp, K
 
 
+def _bounds(env) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` of the env's log10 parameters, in ``envs.PARAM_NAMES`` order."""
+    space = envs.ImpedanceSpace(env.bounds)
+    return space.lo.numpy(), space.hi.numpy()
+
+
 def param_draws(env, n: int, seed: int) -> np.ndarray:
     """``(n, 5)`` log10 parameter sets drawn uniformly within the env's bounds (stable and unstable ones)."""
-    b = env.bounds
-    lo, hi = (np.array([getattr(b, k)[i] for k in envs.PARAM_NAMES]) for i in (0, 1))
+    lo, hi = _bounds(env)
     return np.random.default_rng(seed).uniform(lo, hi, (n, len(lo)))
 
 

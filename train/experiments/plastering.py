@@ -195,10 +195,10 @@ def run(cfg: PlasterRunConfig, ctx: Any) -> Result:
 
 
 def _plot(out: dict, cell: Any, path: Path) -> Path:
-    from knife_net._train import _plt
+    from matplotlib.figure import Figure
 
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig = Figure(figsize=(9, 4))
+    ax = fig.subplots()
     for mode, r in out.items():
         lg = r["log"]["incl"]
         t = np.arange(len(lg)) * 0.01
@@ -213,10 +213,10 @@ def _plot(out: dict, cell: Any, path: Path) -> Path:
 
 
 def _plot_tip(out: dict, path: Path) -> Path:
-    from knife_net._train import _plt
+    from matplotlib.figure import Figure
 
-    plt = _plt()
-    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    fig = Figure(figsize=(9, 5))
+    axes = fig.subplots(2, 1, sharex=True)
     for mode, r in out.items():
         t = np.arange(len(r["log"]["tip_s"])) * 0.01
         axes[0].plot(t, 1e3 * r["log"]["tip_n"][:, 0], label=mode, lw=1)
